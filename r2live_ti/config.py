@@ -1,0 +1,326 @@
+"""Typed, validated configuration: one small frozen section per subsystem, loaded from YAML.
+
+Every parameter is declared with `param(default, unit, doc)`; the loader rejects unknown keys
+and wrong types with a `ConfigError` naming the key, the file and the expected type, and
+`dump_yaml` writes the full default configuration with each parameter's unit and meaning.
+
+Adding a parameter: add a `param(...)` field to its section. Adding a section: write a frozen
+dataclass of params and add it as a field of `Config` with `section(...)`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+
+from .errors import ConfigError
+
+_MISSING = dataclasses.MISSING
+
+
+def param(default: Any, unit: str, doc: str, *, choices: tuple | None = None,
+          min: float | None = None, max: float | None = None, length: int | None = None):  # noqa: A002
+    """A documented config parameter. `unit` is "-" for dimensionless values and flags."""
+    meta = {"unit": unit, "doc": doc, "choices": choices, "min": min, "max": max, "length": length}
+    if isinstance(default, (list, dict)):
+        frozen = tuple(tuple(r) if isinstance(r, list) else r for r in default) if isinstance(default, list) else default
+        return field(default_factory=lambda: frozen, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def section(cls, doc: str):
+    return field(default_factory=cls, metadata={"doc": doc, "section": True})
+
+
+# --------------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    arch: str = param("cpu", "-", "Taichi backend for the kernels", choices=("cpu", "cuda", "vulkan", "metal", "auto"))
+    cpu_threads: int = param(0, "threads", "CPU threads for Taichi kernels (0 = all cores)", min=0)
+    deterministic: bool = param(True, "-", "run the sliding window synchronously so runs are repeatable")
+
+
+@dataclass(frozen=True)
+class IoConfig:
+    imu_topic: str = param("", "-", "IMU topic; empty = detect from message types")
+    lidar_topic: str = param("", "-", "LiDAR topic; empty = detect from message types")
+    camera_topic: str = param("", "-", "camera topic; empty = detect from message types (first camera)")
+    ground_truth_topic: str = param("", "-", "ground-truth pose/odometry topic; empty = detect")
+    accel_in_g: str = param("auto", "-", "accelerometer units: auto (detect from the static magnitude), 'g' or 'm_s2'",
+                            choices=("auto", "g", "m_s2"))
+    lidar_min_range_m: float = param(0.1, "m", "points closer than this to the LiDAR are dropped", min=0.0)
+    lidar_max_range_m: float = param(200.0, "m", "points farther than this are dropped", min=0.0)
+    max_time_jump_s: float = param(1.0, "s", "a forward jump in a stream's stamps larger than this is reported as a time jump", min=0.0)
+    max_message_bytes: int = param(256 * 1024 * 1024, "bytes", "messages declaring more data than this are rejected as damaged", min=1)
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    rate_hz: float = param(200.0, "Hz", "nominal IMU rate (used to size gaps)", min=1.0)
+    gyro_noise_density: float = param(1.7e-4, "rad/s/sqrt(Hz)", "gyroscope white noise density (BMI088: 0.014 deg/s/sqrt(Hz))", min=0.0)
+    accel_noise_density: float = param(1.8e-3, "m/s^2/sqrt(Hz)", "accelerometer white noise density (BMI088: 175 ug/sqrt(Hz))", min=0.0)
+    gyro_random_walk: float = param(2.0e-5, "rad/s^2/sqrt(Hz)", "gyroscope bias random walk density", min=0.0)
+    accel_random_walk: float = param(3.0e-4, "m/s^3/sqrt(Hz)", "accelerometer bias random walk density", min=0.0)
+    gravity_m_s2: float = param(9.81, "m/s^2", "magnitude of gravity", min=0.0)
+    init_window_s: float = param(1.0, "s", "length of the stationary window used for static initialisation", min=0.05)
+    init_max_gyro_std_rad_s: float = param(0.02, "rad/s", "max gyro standard deviation for a window to count as at rest", min=0.0)
+    init_max_accel_std_m_s2: float = param(0.15, "m/s^2", "max accelerometer standard deviation for a window to count as at rest", min=0.0)
+    max_gap_s: float = param(0.1, "s", "IMU gaps longer than this are bridged by holding the last sample and flagged", min=0.0)
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    point_stride: int = param(1, "-", "keep every n-th point of a scan before downsampling", min=1)
+    downsample_voxel_m: float = param(0.3, "m", "voxel size of the per-scan downsampling filter used for the update", min=0.0)
+    max_points_per_update: int = param(4000, "points", "at most this many points enter one ESIKF update", min=10)
+    knn: int = param(5, "points", "neighbours used to fit a local plane", min=3, max=10)
+    plane_max_dist_m: float = param(0.1, "m", "max distance of a neighbour to its fitted plane", min=0.0)
+    max_knn_dist_m: float = param(1.0, "m", "neighbours farther than this from the query are not used", min=0.0)
+    range_noise_m: float = param(0.02, "m", "LiDAR range noise standard deviation (eq. 15)", min=0.0)
+    max_residual_m: float = param(0.5, "m", "points with a larger point-to-plane residual are rejected as outliers", min=0.0)
+    deskew: bool = param(True, "-", "motion-compensate each point by IMU back-propagation to the scan end")
+    extrinsic_R_IL: list = param([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], "-", "rotation of the LiDAR frame in the IMU frame (3x3); overridden by the recording's calibration when present", length=3)
+    extrinsic_p_IL: list = param([0.0, 0.0, 0.0], "m", "position of the LiDAR in the IMU frame", length=3)
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    voxel_size_m: float = param(0.5, "m", "edge of an odometry-map voxel", min=0.01)
+    points_per_voxel: int = param(20, "points", "max points kept in one voxel", min=1, max=64)
+    insert_min_dist_m: float = param(0.1, "m", "a new point closer than this to a stored one in its voxel is not inserted", min=0.0)
+    capacity_voxels: int = param(200_000, "voxels", "hash-table capacity; voxels far from the sensor are evicted when full", min=1024)
+    evict_radius_m: float = param(150.0, "m", "voxels farther than this from the sensor are evicted", min=1.0)
+    dense_voxel_m: float = param(0.05, "m", "voxel size of the dense coloured map exported to map.ply", min=0.005)
+    dense_tile_m: float = param(20.0, "m", "edge of a dense-map tile streamed to disk", min=1.0)
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    error_state: str = param("so3", "-", "error-state formulation: so3 (R2LIVE) or right_invariant (DRI SE_2(3))",
+                             choices=("so3", "right_invariant"))
+    max_iterations: int = param(4, "-", "max ESIKF iterations per update", min=1, max=50)
+    convergence_eps: float = param(1e-3, "-", "stop iterating when every |dx| entry is below this (rad or m)", min=0.0)
+    init_pos_std_m: float = param(1e-3, "m", "initial position standard deviation", min=0.0)
+    init_rot_std_rad: float = param(1e-3, "rad", "initial attitude standard deviation", min=0.0)
+    init_vel_std_m_s: float = param(0.05, "m/s", "initial velocity standard deviation", min=0.0)
+    init_gyro_bias_std: float = param(1e-3, "rad/s", "initial gyro bias standard deviation", min=0.0)
+    init_accel_bias_std: float = param(0.05, "m/s^2", "initial accelerometer bias standard deviation", min=0.0)
+    init_ext_rot_std_rad: float = param(0.01, "rad", "initial camera-IMU rotation standard deviation", min=0.0)
+    init_ext_pos_std_m: float = param(0.01, "m", "initial camera-IMU translation standard deviation", min=0.0)
+    estimate_extrinsic: bool = param(True, "-", "estimate the camera-IMU extrinsic online")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    enabled: bool = param(True, "-", "use the camera when the recording has one")
+    max_features: int = param(150, "features", "feature budget per image", min=10)
+    grid_cols: int = param(8, "-", "columns of the detection grid", min=1)
+    grid_rows: int = param(6, "-", "rows of the detection grid", min=1)
+    min_feature_dist_px: float = param(20.0, "px", "minimum distance between features", min=1.0)
+    klt_window_px: int = param(21, "px", "KLT window size", min=5)
+    klt_levels: int = param(3, "-", "KLT pyramid levels", min=0)
+    fb_max_err_px: float = param(1.0, "px", "max forward-backward KLT error", min=0.0)
+    pixel_noise_px: float = param(1.0, "px", "reprojection noise standard deviation", min=0.0)
+    time_offset_s: float = param(0.0, "s", "initial camera time offset t_d (camera stamp + t_d = IMU time)")
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    enabled: bool = param(True, "-", "run the sliding-window factor graph")
+    keyframes: int = param(10, "keyframes", "window size", min=2)
+    max_iterations: int = param(8, "-", "Levenberg-Marquardt iterations per solve", min=1)
+    huber_px: float = param(1.5, "px", "Huber threshold of the reprojection factors", min=0.0)
+    estimate_time_offset: bool = param(True, "-", "estimate the camera time offset t_d")
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    write_map: bool = param(True, "-", "write map.ply")
+    trajectory_formats: list = param(["tum", "kitti", "euroc"], "-", "trajectory files to write")
+    report_html: bool = param(True, "-", "write report.html with plots")
+
+
+@dataclass(frozen=True)
+class Config:
+    runtime: RuntimeConfig = section(RuntimeConfig, "Taichi runtime")
+    io: IoConfig = section(IoConfig, "input decoding and topic selection")
+    imu: ImuConfig = section(ImuConfig, "IMU noise model and initialisation")
+    lidar: LidarConfig = section(LidarConfig, "LiDAR measurement model (point-to-plane)")
+    map: MapConfig = section(MapConfig, "odometry voxel map and dense map")
+    filter: FilterConfig = section(FilterConfig, "error-state iterated Kalman filter")
+    camera: CameraConfig = section(CameraConfig, "visual front end and camera update")
+    window: WindowConfig = section(WindowConfig, "sliding-window factor graph")
+    output: OutputConfig = section(OutputConfig, "results folder")
+
+
+# --------------------------------------------------------------------------------------------
+# Loading and validation
+# --------------------------------------------------------------------------------------------
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _check_value(key: str, value: Any, f: dataclasses.Field, tp, where: str) -> Any:
+    meta = f.metadata
+    origin = typing.get_origin(tp)
+    if origin is typing.Union:  # Optional[X]
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        tp = args[0]
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: key '{key}' expects bool (true/false), got {type(value).__name__} {value!r}")
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: key '{key}' expects int, got {type(value).__name__} {value!r}")
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: key '{key}' expects float, got {type(value).__name__} {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: key '{key}' must be finite, got {value!r}")
+    elif tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: key '{key}' expects str, got {type(value).__name__} {value!r}")
+    elif tp is list:
+        value = _check_list(key, value, meta, where)
+    if meta.get("choices") and value not in meta["choices"]:
+        raise ConfigError(f"{where}: key '{key}' must be one of {list(meta['choices'])}, got {value!r}")
+    if meta.get("min") is not None and isinstance(value, (int, float)) and value < meta["min"]:
+        raise ConfigError(f"{where}: key '{key}' must be >= {meta['min']}, got {value!r}")
+    if meta.get("max") is not None and isinstance(value, (int, float)) and value > meta["max"]:
+        raise ConfigError(f"{where}: key '{key}' must be <= {meta['max']}, got {value!r}")
+    return value
+
+
+def _check_list(key: str, value: Any, meta: dict, where: str) -> tuple:
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"{where}: key '{key}' expects a list, got {type(value).__name__} {value!r}")
+    if meta.get("length") is not None and len(value) != meta["length"]:
+        raise ConfigError(f"{where}: key '{key}' expects a list of {meta['length']} entries, got {len(value)}")
+    out = []
+    for v in value:
+        if isinstance(v, (list, tuple)):
+            if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+                raise ConfigError(f"{where}: key '{key}' expects numbers in its rows, got {v!r}")
+            out.append(tuple(float(x) for x in v))
+        elif isinstance(v, bool):
+            raise ConfigError(f"{where}: key '{key}' expects numbers or strings, got {v!r}")
+        else:
+            out.append(float(v) if isinstance(v, (int, float)) else v)
+    return tuple(out)
+
+
+def _build(cls, data: dict, prefix: str, where: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: '{prefix.rstrip('.') or 'top level'}' must be a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key '{prefix}{unknown[0]}'; known keys in "
+                          f"'{prefix.rstrip('.') or 'top level'}': {', '.join(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        f = fields[name]
+        if f.metadata.get("section"):
+            kwargs[name] = _build(hints[name], value if value is not None else {}, f"{prefix}{name}.", where)
+        else:
+            kwargs[name] = _check_value(f"{prefix}{name}", value, f, hints[name], where)
+    return cls(**kwargs)
+
+
+def from_dict(data: dict | None, where: str = "<dict>") -> Config:
+    """Build a validated Config from a (partial) nested mapping; missing keys keep defaults."""
+    return _build(Config, data or {}, "", where)
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> Config:
+    """Load a YAML config file (partial files are fine), then apply nested `overrides`."""
+    data: dict = {}
+    where = "<defaults>"
+    if path is not None:
+        p = Path(path)
+        where = str(p)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {p}: {exc.strerror or exc}") from exc
+        try:
+            data = yaml.safe_load(text) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from exc
+    merged = _merge(data, overrides or {})
+    return from_dict(merged, where)
+
+
+def _merge(a: dict, b: dict) -> dict:
+    if not isinstance(a, dict):
+        return b
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def to_dict(cfg) -> dict:
+    """Plain nested dict (lists, not tuples) of a config or section."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = [list(x) if isinstance(x, tuple) else x for x in v]
+        else:
+            out[f.name] = v
+    return out
+
+
+def replace(cfg: Config, **sections) -> Config:
+    """Copy of `cfg` with whole sections or nested dict overrides replaced, validated again."""
+    return from_dict(_merge(to_dict(cfg), sections), "<replace>")
+
+
+def dump_yaml(cfg: Config | None = None) -> str:
+    """The configuration as YAML, each parameter preceded by a comment with its unit and meaning."""
+    cfg = cfg or Config()
+    lines = ["# r2live_ti configuration. Every key is optional; omitted keys keep these defaults.",
+             "# Units are given per key ('-' = dimensionless or a flag)."]
+    for sf in dataclasses.fields(cfg):
+        sec = getattr(cfg, sf.name)
+        lines += ["", f"# {sf.metadata.get('doc', '')}", f"{sf.name}:"]
+        for f in dataclasses.fields(sec):
+            m = f.metadata
+            extra = f" One of: {', '.join(map(str, m['choices']))}." if m.get("choices") else ""
+            lines.append(f"  # [{m['unit']}] {m['doc']}.{extra}")
+            value = to_dict(sec)[f.name]
+            dumped = yaml.safe_dump({f.name: value}, default_flow_style=True, width=1000).strip()
+            lines.append(f"  {dumped[1:-1] if dumped.startswith('{') else dumped}")
+    return "\n".join(lines) + "\n"
+
+
+def parameter_docs(cfg: Config | None = None) -> dict[str, dict]:
+    """{"section.key": {"unit", "doc", "default"}} for every parameter (used by docs and tests)."""
+    cfg = cfg or Config()
+    out = {}
+    for sf in dataclasses.fields(cfg):
+        sec = getattr(cfg, sf.name)
+        for f in dataclasses.fields(sec):
+            out[f"{sf.name}.{f.name}"] = {"unit": f.metadata["unit"], "doc": f.metadata["doc"],
+                                          "default": to_dict(sec)[f.name]}
+    return out
+
+
+__all__ = ["Config", "ConfigError", "load_config", "from_dict", "to_dict", "dump_yaml", "replace",
+           "parameter_docs", "param", "section", "Optional"]

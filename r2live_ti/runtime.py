@@ -1,0 +1,76 @@
+"""Taichi runtime initialisation. The only place in the library that calls `ti.init`.
+
+Apps and test fixtures call `init(arch)` once; importing any module never initialises Taichi.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+
+from .errors import RuntimeBackendError
+
+log = logging.getLogger(__name__)
+
+ARCHES = ("cpu", "cuda", "vulkan", "metal", "auto")
+_lock = threading.Lock()
+_state: dict = {"arch": None}
+
+
+def _ti_arch(ti, name: str):
+    # "auto" asks Taichi for a GPU; Taichi itself falls back to the CPU when none is usable.
+    return {"auto": ti.gpu, "cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan,
+            "metal": ti.metal}[name]
+
+
+def init(arch: str = "cpu", *, debug: bool = False, kernel_profiler: bool = False,
+         cpu_max_num_threads: int | None = None, random_seed: int = 0) -> str:
+    """Initialise Taichi once per process and return the backend name actually in use.
+
+    Calling again with the same arch is a no-op; a different arch re-initialises Taichi (all
+    fields are lost, so owners must be rebuilt). Raises RuntimeBackendError when the backend
+    requested explicitly is not available.
+    """
+    if arch not in ARCHES:
+        raise RuntimeBackendError(f"unknown Taichi arch {arch!r}; choose one of {', '.join(ARCHES)}")
+    with _lock:
+        if _state["arch"] is not None and _state.get("requested") == (arch, kernel_profiler):
+            return _state["arch"]
+        import taichi as ti  # noqa: PLC0415 - Taichi is imported lazily on purpose
+
+        kwargs = dict(arch=_ti_arch(ti, arch), debug=debug, kernel_profiler=kernel_profiler,
+                      offline_cache=True, random_seed=random_seed, log_level=ti.WARN)
+        if cpu_max_num_threads:
+            kwargs["cpu_max_num_threads"] = int(cpu_max_num_threads)
+        ti.init(**kwargs)
+        used = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
+        if arch not in ("auto", used):
+            raise RuntimeBackendError(
+                f"Taichi backend {arch!r} is not available here (fell back to {used!r}); "
+                "use --arch cpu or install the driver")
+        _state.update(arch=used, requested=(arch, kernel_profiler))
+        log.info("taichi initialised on %s", used)
+        return used
+
+
+def current_arch() -> str | None:
+    """The backend in use, or None before `init`."""
+    return _state["arch"]
+
+
+def describe_default_backend(arch: str = "cpu") -> str:
+    """Which backend `init(arch)` would use, without initialising Taichi."""
+    if arch != "auto":
+        return arch
+    try:
+        from taichi._lib import core  # noqa: PLC0415 - compiled-in backends, no device probe
+    except Exception:  # noqa: BLE001
+        return "cpu"
+    built = [n for n in ("cuda", "vulkan", "metal") if getattr(core, f"with_{n}")()]
+    return f"auto (first usable of {', '.join(built + ['cpu'])})"
+
+
+def sync() -> None:
+    """Wait for queued kernels (stage timings are taken only after a sync)."""
+    if _state["arch"] is not None:
+        import taichi as ti  # noqa: PLC0415
+        ti.sync()
