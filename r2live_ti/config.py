@@ -74,6 +74,8 @@ class ImuConfig:
     init_max_gyro_std_rad_s: float = param(0.02, "rad/s", "max gyro standard deviation for a window to count as at rest", min=0.0)
     init_max_accel_std_m_s2: float = param(0.15, "m/s^2", "max accelerometer standard deviation for a window to count as at rest", min=0.0)
     max_gap_s: float = param(0.1, "s", "IMU gaps longer than this are bridged by holding the last sample and flagged", min=0.0)
+    init_timeout_s: float = param(10.0, "s", "static initialisation fails (InitializationError) when no window of IMU data within this span is at rest", min=0.1)
+    init_gravity_tolerance: float = param(0.1, "-", "max relative difference between the static accelerometer magnitude and gravity_m_s2 before initialisation fails (units/scale check)", min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)

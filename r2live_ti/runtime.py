@@ -4,7 +4,10 @@ Apps and test fixtures call `init(arch)` once; importing any module never initia
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
+import os
 import threading
 
 from .errors import RuntimeBackendError
@@ -22,6 +25,11 @@ def _ti_arch(ti, name: str):
             "metal": ti.metal}[name]
 
 
+def _arch_family(name: str) -> str:
+    """Taichi reports CPU backends by ISA (x64, arm64); we call them all "cpu"."""
+    return "cpu" if name in ("x64", "arm64", "x86_64", "cpu") else name
+
+
 def init(arch: str = "cpu", *, debug: bool = False, kernel_profiler: bool = False,
          cpu_max_num_threads: int | None = None, random_seed: int = 0) -> str:
     """Initialise Taichi once per process and return the backend name actually in use.
@@ -35,14 +43,17 @@ def init(arch: str = "cpu", *, debug: bool = False, kernel_profiler: bool = Fals
     with _lock:
         if _state["arch"] is not None and _state.get("requested") == (arch, kernel_profiler):
             return _state["arch"]
+        os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # keep stdout clean for --json
         import taichi as ti  # noqa: PLC0415 - Taichi is imported lazily on purpose
 
         kwargs = dict(arch=_ti_arch(ti, arch), debug=debug, kernel_profiler=kernel_profiler,
                       offline_cache=True, random_seed=random_seed, log_level=ti.WARN)
         if cpu_max_num_threads:
             kwargs["cpu_max_num_threads"] = int(cpu_max_num_threads)
-        ti.init(**kwargs)
-        used = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
+        with contextlib.redirect_stdout(io.StringIO()) as banner:  # ti.init prints "Starting on arch"
+            ti.init(**kwargs)
+        log.debug(banner.getvalue().strip())
+        used = _arch_family(str(ti.lang.impl.current_cfg().arch).split(".")[-1])
         if arch not in ("auto", used):
             raise RuntimeBackendError(
                 f"Taichi backend {arch!r} is not available here (fell back to {used!r}); "

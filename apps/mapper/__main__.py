@@ -1,0 +1,6 @@
+"""`python -m r2live_ti.apps.mapper` is `r2live-mapper`."""
+import sys
+
+from .cli import main
+
+sys.exit(main())

@@ -1,0 +1,264 @@
+"""SO(3): hat/vee, Exp/Log, right/left Jacobians and their inverses, quaternions (NumPy, float64).
+
+Conventions (DESIGN.md section 3):
+- Rotations are 3x3 float64 matrices; every function is vectorised over leading axes, so `r` may
+  be (3,) or (..., 3) and `R` (3, 3) or (..., 3, 3).
+- `exp_so3(r)` is the rotation by angle |r| (rad) about the unit axis r/|r| (Rodrigues formula).
+- `jr(r)` is the right Jacobian: Exp(r + d) ~= Exp(r) Exp(jr(r) d) for small d; `jl(r) = jr(-r)`
+  with Exp(r + d) ~= Exp(jl(r) d) Exp(r). `jr_inv` is R2LIVE eq. (23).
+- Quaternions appear only at I/O and are always named with their order: `xyzw` (ROS, SciPy) or
+  `wxyz` (Eigen constructor, EuRoC CSV). They are Hamilton quaternions; q and -q are the same
+  rotation and `rot_to_quat_*` returns the canonical sign w >= 0.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "skew", "vee", "exp_so3", "log_so3", "jr", "jr_inv", "jl", "jl_inv", "normalize_rotation",
+    "is_rotation", "quat_xyzw_to_rot", "rot_to_quat_xyzw", "quat_wxyz_to_rot", "rot_to_quat_wxyz",
+    "quat_xyzw_to_wxyz", "quat_wxyz_to_xyzw", "quat_multiply_xyzw", "quat_conjugate_xyzw",
+    "rotation_angle",
+]
+
+_EYE3 = np.eye(3)
+# Below this angle (rad) the Jacobian coefficients use their Taylor series (no cancellation).
+_SERIES_ANGLE = 0.05
+
+
+def _vec3(v) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape[-1:] != (3,):
+        raise ValueError(f"expected a 3-vector (..., 3), got shape {a.shape}")
+    return a
+
+
+def _mat3(M) -> np.ndarray:
+    a = np.asarray(M, dtype=np.float64)
+    if a.shape[-2:] != (3, 3):
+        raise ValueError(f"expected a 3x3 matrix (..., 3, 3), got shape {a.shape}")
+    return a
+
+
+def skew(v) -> np.ndarray:
+    """[v]x, the 3x3 cross-product matrix: skew(a) @ b == cross(a, b). (..., 3) -> (..., 3, 3)."""
+    v = _vec3(v)
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    o = np.zeros_like(x)
+    return np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2)
+
+
+def vee(M) -> np.ndarray:
+    """Inverse of `skew` (uses the antisymmetric part of M). (..., 3, 3) -> (..., 3)."""
+    M = _mat3(M)
+    return 0.5 * np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
+                           M[..., 1, 0] - M[..., 0, 1]], -1)
+
+
+def _coeffs_AB(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A = sin(t)/t and B = (1 - cos t)/t^2, evaluated without cancellation for any t >= 0."""
+    A = np.sinc(t / np.pi)
+    B = 0.5 * np.sinc(t / (2.0 * np.pi)) ** 2
+    return A, B
+
+
+def _coeff_C(t: np.ndarray) -> np.ndarray:
+    """C = (t - sin t)/t^3; Taylor series below `_SERIES_ANGLE`."""
+    t2 = t * t
+    small = t < _SERIES_ANGLE
+    ts = np.where(small, 1.0, t)
+    direct = (ts - np.sin(ts)) / (ts * ts * ts)
+    series = 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0 - t2 * t2 * t2 / 362880.0
+    return np.where(small, series, direct)
+
+
+def _coeff_D(t: np.ndarray) -> np.ndarray:
+    """D = 1/t^2 - (1 + cos t)/(2 t sin t), the [r]x^2 coefficient of eq. (23); series for small t."""
+    t2 = t * t
+    small = t < _SERIES_ANGLE
+    ts = np.where(small, 1.0, t)
+    # (1 + cos t) / (2 t sin t) == 1 / (2 t tan(t/2)), free of cancellation near t = pi
+    direct = 1.0 / (ts * ts) - 1.0 / (2.0 * ts * np.tan(0.5 * ts))
+    series = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2 * t2 * t2 / 1209600.0
+    return np.where(small, series, direct)
+
+
+def rotation_angle(R) -> np.ndarray:
+    """Rotation angle in [0, pi] (rad), accurate near 0 and near pi (atan2 of sin and cos)."""
+    R = _mat3(R)
+    s = np.linalg.norm(vee(R), axis=-1)
+    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    return np.arctan2(s, c)
+
+
+def exp_so3(r) -> np.ndarray:
+    """Exp: rotation vector (rad) -> rotation matrix, R = I + A [r]x + B [r]x^2 (Rodrigues)."""
+    r = _vec3(r)
+    t = np.linalg.norm(r, axis=-1)
+    A, B = _coeffs_AB(t)
+    K = skew(r)
+    return _EYE3 + A[..., None, None] * K + B[..., None, None] * (K @ K)
+
+
+def log_so3(R) -> np.ndarray:
+    """Log: rotation matrix -> rotation vector r with |r| in [0, pi].
+
+    Small and medium angles use the antisymmetric part (r = t / sin t * vee(R)). For angles above
+    pi/2 the axis comes from the symmetric part, (R + R^T)/2 = cos t I + (1 - cos t) a a^T, taking
+    the column of the largest diagonal entry, with the sign of the antisymmetric part; this stays
+    accurate up to and at t = pi (where either sign of the axis is a valid answer).
+    """
+    R = _mat3(R)
+    w = vee(R)                                   # sin(t) * axis
+    s = np.linalg.norm(w, axis=-1)
+    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    t = np.arctan2(s, c)
+    # 1. antisymmetric route: r = (t / sin t) w; t = atan2(s, c) ~ s for tiny angles (no cancellation)
+    zero = s == 0.0
+    f = np.where(zero, 1.0, t / np.where(zero, 1.0, s))
+    r_anti = f[..., None] * w
+    # 2. symmetric route for t > pi/2: a a^T = (sym(R) - c I) / (1 - c)
+    denom = np.where(c < 0.0, 1.0 - c, 1.0)
+    M = (0.5 * (R + np.swapaxes(R, -1, -2)) - c[..., None, None] * _EYE3) / denom[..., None, None]
+    diag = np.diagonal(M, axis1=-2, axis2=-1)
+    k = np.argmax(diag, axis=-1)
+    col = np.take_along_axis(M, k[..., None, None].repeat(3, axis=-1), axis=-2)[..., 0, :]
+    ncol = np.linalg.norm(col, axis=-1, keepdims=True)
+    axis = col / np.where(ncol > 0.0, ncol, 1.0)
+    sign = np.where(np.sum(axis * w, axis=-1) < 0.0, -1.0, 1.0)
+    r_sym = (sign * t)[..., None] * axis
+    return np.where((c < 0.0)[..., None], r_sym, r_anti)
+
+
+def jr(r) -> np.ndarray:
+    """Right Jacobian of SO(3): J_r(r) = I - B [r]x + C [r]x^2 (B, C as in `_coeffs_AB`, `_coeff_C`)."""
+    r = _vec3(r)
+    t = np.linalg.norm(r, axis=-1)
+    _, B = _coeffs_AB(t)
+    C = _coeff_C(t)
+    K = skew(r)
+    return _EYE3 - B[..., None, None] * K + C[..., None, None] * (K @ K)
+
+
+def jr_inv(r) -> np.ndarray:
+    """Inverse right Jacobian, R2LIVE eq. (23): I + 1/2 [r]x + (1/|r|^2 - (1+cos|r|)/(2|r| sin|r|)) [r]x^2.
+
+    Singular at |r| = 2 pi; rotation vectors from `log_so3` have |r| <= pi.
+    """
+    r = _vec3(r)
+    t = np.linalg.norm(r, axis=-1)
+    K = skew(r)
+    return _EYE3 + 0.5 * K + _coeff_D(t)[..., None, None] * (K @ K)  # eq. (23)
+
+
+def jl(r) -> np.ndarray:
+    """Left Jacobian J_l(r) = J_r(-r) = I + B [r]x + C [r]x^2."""
+    return jr(-_vec3(r))
+
+
+def jl_inv(r) -> np.ndarray:
+    """Inverse left Jacobian J_l^-1(r) = J_r^-1(-r)."""
+    return jr_inv(-_vec3(r))
+
+
+def normalize_rotation(R) -> np.ndarray:
+    """Nearest rotation matrix (Frobenius norm) by SVD projection, det = +1."""
+    R = _mat3(R)
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0.0, 1.0, d)
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def is_rotation(R, tol: float = 1e-6) -> bool:
+    """True when every R is orthonormal with det +1 within `tol`."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape[-2:] != (3, 3) or not np.all(np.isfinite(R)):
+        return False
+    err = np.abs(np.swapaxes(R, -1, -2) @ R - _EYE3).max()
+    return bool(err < tol and np.all(np.abs(np.linalg.det(R) - 1.0) < tol))
+
+
+# ---- quaternions (I/O only) -----------------------------------------------------------------
+
+def _quat(q) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1:] != (4,):
+        raise ValueError(f"expected a quaternion (..., 4), got shape {q.shape}")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(~np.isfinite(n)) or np.any(n < 1e-12):
+        raise ValueError("quaternion has zero or non-finite norm")
+    return q / n
+
+
+def quat_xyzw_to_wxyz(q) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([q[..., 3:4], q[..., 0:3]], -1)
+
+
+def quat_wxyz_to_xyzw(q) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([q[..., 1:4], q[..., 0:1]], -1)
+
+
+def quat_xyzw_to_rot(q) -> np.ndarray:
+    """Unit quaternion (x, y, z, w), normalised first -> rotation matrix. (..., 4) -> (..., 3, 3)."""
+    q = _quat(q)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def quat_wxyz_to_rot(q) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) -> rotation matrix."""
+    return quat_xyzw_to_rot(quat_wxyz_to_xyzw(q))
+
+
+def rot_to_quat_xyzw(R) -> np.ndarray:
+    """Rotation matrix -> unit quaternion (x, y, z, w) with w >= 0 (Shepperd's method, stable)."""
+    R = _mat3(R)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    d0, d1, d2 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    # four candidate |component| * 4 values; pick the largest for numerical stability
+    cand = np.stack([1 + tr, 1 + 2 * d0 - tr, 1 + 2 * d1 - tr, 1 + 2 * d2 - tr], -1)  # 4w^2, 4x^2, ...
+    k = np.argmax(cand, axis=-1)
+    s = np.sqrt(np.take_along_axis(cand, k[..., None], -1)[..., 0])  # 2 |q_k| >= 1
+    r21, r12 = R[..., 2, 1], R[..., 1, 2]
+    r02, r20 = R[..., 0, 2], R[..., 2, 0]
+    r10, r01 = R[..., 1, 0], R[..., 0, 1]
+    h = 0.5 * s       # |q_k|
+    f = 0.5 / s       # 1 / (4 |q_k|)
+    qw = np.stack([(r21 - r12) * f, (r02 - r20) * f, (r10 - r01) * f, h], -1)
+    qx = np.stack([h, (r01 + r10) * f, (r02 + r20) * f, (r21 - r12) * f], -1)
+    qy = np.stack([(r01 + r10) * f, h, (r12 + r21) * f, (r02 - r20) * f], -1)
+    qz = np.stack([(r02 + r20) * f, (r12 + r21) * f, h, (r10 - r01) * f], -1)
+    q = np.select([(k == 0)[..., None], (k == 1)[..., None], (k == 2)[..., None]], [qw, qx, qy], qz)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where((q[..., 3] < 0.0)[..., None], -q, q)
+
+
+def rot_to_quat_wxyz(R) -> np.ndarray:
+    """Rotation matrix -> unit quaternion (w, x, y, z) with w >= 0."""
+    return quat_xyzw_to_wxyz(rot_to_quat_xyzw(R))
+
+
+def quat_multiply_xyzw(q1, q2) -> np.ndarray:
+    """Hamilton product q1 * q2 in (x, y, z, w) order: rot(q1 * q2) = rot(q1) @ rot(q2)."""
+    a = np.asarray(q1, dtype=np.float64)
+    b = np.asarray(q2, dtype=np.float64)
+    x1, y1, z1, w1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    x2, y2, z2, w2 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+                     w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], -1)
+
+
+def quat_conjugate_xyzw(q) -> np.ndarray:
+    """Conjugate (inverse of a unit quaternion) in (x, y, z, w) order."""
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([-q[..., 0:3], q[..., 3:4]], -1)

@@ -1,0 +1,278 @@
+"""Offline runner: source -> estimator -> results folder.
+
+`run(dataset, out_dir, config)` opens a recording, feeds its records in time order to the
+estimator, collects the trajectory, per-frame timings and health from the estimator's events,
+and writes the results folder (DESIGN.md section 6). It works from Python as well as from the CLI;
+Taichi must have been initialised by the caller (`r2live_ti.runtime.init`).
+
+Interrupt safety: `stop` (a threading.Event) is checked between records; whatever was processed
+is written out in the `finally` block, every file atomically.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import yaml
+
+from .config import Config, load_config, to_dict
+from .errors import R2liveError
+from .types import CameraFrame, ImuSample, LidarScan, PoseStamped
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Progress:
+    """What a progress callback receives (at most a few times a second)."""
+
+    processed_s: float  # recording time processed so far
+    total_s: float | None  # recording length when known
+    wall_s: float
+    frames: int
+    health: dict
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.processed_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+@dataclass
+class RunResult:
+    out_dir: Path
+    report: dict
+    interrupted: bool = False
+    files: dict = field(default_factory=dict)
+
+
+class _Collector:
+    """Subscribes to estimator events and keeps what the results folder needs."""
+
+    def __init__(self, t0_ns: int):
+        self.t0_ns = t0_ns
+        self.stamps_s: list[float] = []
+        self.p_GI: list[np.ndarray] = []
+        self.R_GI: list[np.ndarray] = []
+        self.cov_pose: list[np.ndarray | None] = []
+        self.timings: list[dict] = []
+        self.health: list[dict] = []
+
+    def __call__(self, event) -> None:
+        if type(event).__name__ != "FrameProcessed":
+            return
+        self.stamps_s.append(float(event.stamp_s))
+        self.p_GI.append(np.asarray(event.p_GI, float).copy())
+        self.R_GI.append(np.asarray(event.R_GI, float).copy())
+        self.cov_pose.append(getattr(event, "cov_pose", None))
+        self.timings.append({"stamp_s": float(event.stamp_s), "kind": getattr(event, "kind", "lidar"),
+                             **{k: float(v) for k, v in (event.timings or {}).items()}})
+        self.health.append({"stamp_s": float(event.stamp_s), "kind": getattr(event, "kind", "lidar"),
+                            **_flat_health(event.health or {})})
+
+
+def _flat_health(h: dict) -> dict:
+    out = {}
+    for k, v in h.items():
+        if isinstance(v, (bool, np.bool_)):
+            out[k] = int(bool(v))
+        elif isinstance(v, (int, float, np.integer, np.floating)):
+            out[k] = float(v) if isinstance(v, (float, np.floating)) else int(v)
+        elif isinstance(v, (list, tuple, np.ndarray)) and np.size(v) <= 6:
+            for i, x in enumerate(np.ravel(v)):
+                out[f"{k}_{i}"] = float(x)
+    return out
+
+
+def resolve_calibration(source_calibration: dict, cfg: Config) -> dict:
+    """Calibration from the recording, falling back to the config's LiDAR extrinsic."""
+    calib = dict(source_calibration or {})
+    if "T_IL" not in calib:
+        T = np.eye(4)
+        T[:3, :3] = np.asarray(cfg.lidar.extrinsic_R_IL, float)
+        T[:3, 3] = np.asarray(cfg.lidar.extrinsic_p_IL, float)
+        calib["T_IL"] = T.tolist()
+    return calib
+
+
+def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | None = None, *,
+        use_camera: bool = True, start_s: float | None = None, end_s: float | None = None,
+        on_progress: Callable[[Progress], None] | None = None, stop: threading.Event | None = None,
+        backend: str = "taichi") -> RunResult:
+    """Run the estimator over a recording and write the results folder. Returns the report."""
+    from .estimator import Estimator  # noqa: PLC0415 - keeps `import r2live_ti.pipeline` light
+    from .io.sources import open_source  # noqa: PLC0415
+    from .map import VoxelMap  # noqa: PLC0415
+
+    cfg = config if isinstance(config, Config) else load_config(config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    # 1. open the recording and resolve the calibration
+    roles = ("imu", "lidar", "camera", "ground_truth") if use_camera and cfg.camera.enabled else ("imu", "lidar", "ground_truth")
+    src = open_source(dataset, io_config=cfg.io, roles=roles)
+    calib = resolve_calibration(src.calibration(), cfg)
+    _write_text(out / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    # 2. estimator and its map, events collected
+    lidar_map = VoxelMap(cfg.map, cfg.lidar, backend=backend)
+    est = Estimator(cfg, calib, lidar_map)
+    stop = stop or threading.Event()
+    state = _RunState(src, est, cfg, use_camera=use_camera and cfg.camera.enabled)
+    try:
+        state.loop(start_s, end_s, on_progress, stop)
+    finally:
+        src.close()
+        result = _write_results(out, state, calib, cfg, dataset, interrupted=stop.is_set())
+    return result
+
+
+class _RunState:
+    def __init__(self, src, est, cfg: Config, use_camera: bool):
+        self.src, self.est, self.cfg, self.use_camera = src, est, cfg, use_camera
+        self.t0_ns: int | None = None
+        self.collector: _Collector | None = None
+        self.gt: list[PoseStamped] = []
+        self.counts = {"imu": 0, "lidar": 0, "camera": 0, "ground_truth": 0}
+        self.errors: list[str] = []
+        self.wall_s = 0.0
+        self.last_stamp_s = 0.0
+
+    def loop(self, start_s, end_s, on_progress, stop: threading.Event) -> None:
+        t_wall0 = time.perf_counter()
+        last_cb = 0.0
+        for rec in self.src:
+            if stop.is_set():
+                break
+            if self.t0_ns is None:
+                self.t0_ns = rec.stamp_ns
+                self.collector = _Collector(self.t0_ns)
+                self.est.subscribe(self.collector)
+            t_s = (rec.stamp_ns - self.t0_ns) * 1e-9
+            if start_s is not None and t_s < start_s:
+                continue
+            if end_s is not None and t_s > end_s:
+                break
+            self._feed(rec)
+            self.last_stamp_s = t_s
+            now = time.perf_counter()
+            if on_progress is not None and now - last_cb > 0.25:
+                last_cb = now
+                on_progress(Progress(t_s, None, now - t_wall0, len(self.collector.stamps_s),
+                                     self.collector.health[-1] if self.collector.health else {}))
+        self.wall_s = time.perf_counter() - t_wall0
+
+    def _feed(self, rec) -> None:
+        if isinstance(rec, ImuSample):
+            self.counts["imu"] += 1
+            self.est.feed_imu(rec)
+        elif isinstance(rec, LidarScan):
+            self.counts["lidar"] += 1
+            self.est.feed_lidar(rec)
+        elif isinstance(rec, CameraFrame) and self.use_camera and hasattr(self.est, "feed_image"):
+            self.counts["camera"] += 1
+            self.est.feed_image(rec)
+        elif isinstance(rec, PoseStamped):
+            self.counts["ground_truth"] += 1
+            self.gt.append(rec)
+
+
+# ----------------------------------------------------------------------------------------------
+# results folder
+# ----------------------------------------------------------------------------------------------
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys or ["stamp_s"], restval="")
+    w.writeheader()
+    w.writerows(rows)
+    _write_text(path, buf.getvalue())
+
+
+def _stage_stats(timings: list[dict]) -> dict:
+    stats = {}
+    stages = sorted({k for row in timings for k in row if k not in ("stamp_s", "kind")})
+    for s in stages:
+        v = np.array([row[s] for row in timings if s in row], float)
+        if v.size:
+            stats[s] = {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95)),
+                        "mean_ms": float(v.mean()), "max_ms": float(v.max()), "count": int(v.size)}
+    return stats
+
+
+def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, interrupted: bool) -> RunResult:
+    from .eval.trajectory import Trajectory, write_euroc_csv, write_kitti, write_tum  # noqa: PLC0415
+    from .geometry import rot_to_quat_xyzw  # noqa: PLC0415
+
+    col = st.collector or _Collector(0)
+    t0_ns = st.t0_ns or 0
+    stamps = np.array(col.stamps_s, float) + t0_ns * 1e-9
+    quats = np.array([rot_to_quat_xyzw(R) for R in col.R_GI]).reshape(-1, 4)
+    traj = Trajectory(stamps_s=stamps, p=np.array(col.p_GI, float).reshape(-1, 3), quat_xyzw=quats)
+    files = {}
+    writers = {"tum": (write_tum, "trajectory.tum"), "kitti": (write_kitti, "trajectory.kitti"),
+               "euroc": (write_euroc_csv, "trajectory.euroc.csv")}
+    for fmt in ("tum",) + tuple(f for f in cfg.output.trajectory_formats if f != "tum"):
+        fn, name = writers[fmt]
+        fn(traj, out / name)
+        files[fmt] = str(out / name)
+    _write_csv(out / "timings.csv", col.timings)
+    _write_csv(out / "health.csv", col.health)
+    report = _report(st, col, traj, cfg, dataset, interrupted)
+    _write_text(out / "report.json", json.dumps(report, indent=2, default=_json_default))
+    files.update(timings=str(out / "timings.csv"), health=str(out / "health.csv"), report=str(out / "report.json"))
+    return RunResult(out_dir=out, report=report, interrupted=interrupted, files=files)
+
+
+def _report(st: _RunState, col: _Collector, traj, cfg: Config, dataset, interrupted: bool) -> dict:
+    report = {
+        "dataset": str(dataset),
+        "interrupted": bool(interrupted),
+        "counts": {**st.counts, "frames": len(col.stamps_s)},
+        "processed_s": st.last_stamp_s,
+        "wall_s": st.wall_s,
+        "realtime_factor": st.last_stamp_s / st.wall_s if st.wall_s > 0 else None,
+        "timing": _stage_stats(col.timings),
+        "source_damage": st.src.report.as_dict(),
+        "warnings": list(st.src.report.warnings),
+        "error_state": cfg.filter.error_state,
+    }
+    if hasattr(st.est, "summary"):
+        report["estimator"] = st.est.summary()
+    if st.gt and len(traj.stamps_s) >= 3:
+        report["accuracy"] = _accuracy(traj, st.gt)
+    return report
+
+
+def _accuracy(traj, gt: list[PoseStamped]) -> dict:
+    from .eval import evaluate  # noqa: PLC0415
+    from .eval.trajectory import trajectory_from_poses  # noqa: PLC0415
+
+    try:
+        return evaluate(traj, trajectory_from_poses(gt), align="se3")
+    except R2liveError as exc:
+        return {"error": str(exc)}
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    return str(o)

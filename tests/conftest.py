@@ -1,0 +1,28 @@
+"""Shared fixtures: Taichi on the CPU (initialised once per session) and the shared recordings."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def ti_cpu():
+    """Taichi initialised on the CPU backend (the only place tests call ti.init)."""
+    from r2live_ti import runtime
+
+    return runtime.init("cpu")
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """../shared/data beside the repository; tests that need it skip when it is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"shared recordings not found at {SHARED_DATA} (they live beside the repository)")
+    return SHARED_DATA
