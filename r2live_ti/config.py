@@ -87,6 +87,7 @@ class LidarConfig:
     plane_max_dist_m: float = param(0.1, "m", "max distance of a neighbour to its fitted plane", min=0.0)
     max_knn_dist_m: float = param(1.0, "m", "neighbours farther than this from the query are not used", min=0.0)
     range_noise_m: float = param(0.02, "m", "LiDAR range noise standard deviation (eq. 15)", min=0.0)
+    bearing_noise_rad: float = param(1.5e-3, "rad", "LiDAR beam bearing noise (divergence) standard deviation; with range_noise_m it gives the point covariance of eq. (15)", min=0.0)
     max_residual_m: float = param(0.5, "m", "points with a larger point-to-plane residual are rejected as outliers", min=0.0)
     deskew: bool = param(True, "-", "motion-compensate each point by IMU back-propagation to the scan end")
     extrinsic_R_IL: list = param([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], "-", "rotation of the LiDAR frame in the IMU frame (3x3); overridden by the recording's calibration when present", length=3)
@@ -100,8 +101,13 @@ class MapConfig:
     insert_min_dist_m: float = param(0.1, "m", "a new point closer than this to a stored one in its voxel is not inserted", min=0.0)
     capacity_voxels: int = param(200_000, "voxels", "hash-table capacity; voxels far from the sensor are evicted when full", min=1024)
     evict_radius_m: float = param(150.0, "m", "voxels farther than this from the sensor are evicted", min=1.0)
+    knn_neighbours: int = param(7, "voxels", "voxels searched for nearest neighbours: 7 (own + face neighbours) or 27", choices=(7, 27))
+    plane_min_eig_ratio: float = param(0.01, "-", "a neighbour patch is rejected as collinear when lambda_mid < this * lambda_max", min=0.0, max=1.0)
+    plane_max_eig_ratio: float = param(0.3, "-", "a neighbour patch is rejected as not planar when lambda_min > this * lambda_mid", min=0.0, max=1.0)
     dense_voxel_m: float = param(0.05, "m", "voxel size of the dense coloured map exported to map.ply", min=0.005)
     dense_tile_m: float = param(20.0, "m", "edge of a dense-map tile streamed to disk", min=1.0)
+    dense_max_tiles_in_memory: int = param(64, "tiles", "dense-map tiles kept in memory; beyond this the least recently touched (then farthest) tiles are flushed to dense_tiles/", min=1)
+    dense_max_voxels_in_memory: int = param(4_000_000, "voxels", "dense-map voxels kept in memory (about 44 bytes each, up to 1.5x while merging); beyond this tiles are flushed to disk", min=1000)
 
 
 @dataclass(frozen=True)
@@ -118,6 +124,9 @@ class FilterConfig:
     init_ext_rot_std_rad: float = param(0.01, "rad", "initial camera-IMU rotation standard deviation", min=0.0)
     init_ext_pos_std_m: float = param(0.01, "m", "initial camera-IMU translation standard deviation", min=0.0)
     estimate_extrinsic: bool = param(True, "-", "estimate the camera-IMU extrinsic online")
+    min_lidar_inliers: int = param(30, "points", "a scan with fewer valid point-to-plane correspondences does not update the state (flagged too_few_correspondences)", min=1)
+    degenerate_min_info: float = param(400.0, "1/m^2", "a frame is flagged degenerate when the smallest eigenvalue of the position part of the LiDAR information block is below this (400 = 5 cm from LiDAR alone)", min=0.0)
+    map_evict_every_scans: int = param(10, "scans", "evict map voxels farther than map.evict_radius_m every this many scans (0 = never)", min=0)
 
 
 @dataclass(frozen=True)

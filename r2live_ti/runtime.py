@@ -85,3 +85,26 @@ def sync() -> None:
     if _state["arch"] is not None:
         import taichi as ti  # noqa: PLC0415
         ti.sync()
+
+
+def kernel_profile_records() -> list[tuple[str, float]]:
+    """Per-launch (kernel name, milliseconds) recorded since `init(kernel_profiler=True)`.
+
+    Empty when the profiler is off. Syncs first, so every launched kernel is counted.
+    """
+    if _state["arch"] is None or not _state.get("requested", (None, False))[1]:
+        return []
+    import taichi as ti  # noqa: PLC0415
+
+    prog = ti.lang.impl.get_runtime().prog
+    prog.sync_kernel_profiler()
+    prog.update_kernel_profiler()
+    return [(str(r.name), float(r.kernel_time)) for r in prog.get_kernel_profiler_records()]
+
+
+def clear_kernel_profile() -> None:
+    """Forget the profiler records collected so far (e.g. after warm-up)."""
+    if _state["arch"] is not None and _state.get("requested", (None, False))[1]:
+        import taichi as ti  # noqa: PLC0415
+
+        ti.profiler.clear_kernel_profiler_info()

@@ -105,6 +105,21 @@ def cmd_run(args) -> int:
     return run_command(args)
 
 
+def cmd_profile(args) -> int:
+    from .profile import profile_command
+
+    return profile_command(args)
+
+
+def cmd_batch(args) -> int:
+    from r2live_ti.apps.batch import format_batch, run_batch
+
+    rows = run_batch(args.datasets, args.out, config=args.config, workers=args.workers, arch=args.arch,
+                     use_camera=not args.no_camera)
+    print(format_batch(rows))
+    return 0 if all(r["ok"] for r in rows) else 1
+
+
 def cmd_demo(args) -> int:
     from .run import demo_command
 
@@ -176,6 +191,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _arch_arg(p)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("profile", help="run with Taichi's kernel profiler (CPU) and print per-kernel/per-stage tables")
+    p.add_argument("dataset")
+    p.add_argument("--out", default="r2live_profile", help="results folder")
+    p.add_argument("--config", help="YAML config")
+    p.add_argument("--no-camera", action="store_true")
+    p.add_argument("--start", type=float, default=None)
+    p.add_argument("--end", type=float, default=None)
+    p.set_defaults(func=cmd_profile)
+
+    p = sub.add_parser("batch", help="headless reconstruction of several recordings, one results folder each")
+    p.add_argument("datasets", nargs="+")
+    p.add_argument("--out", required=True, help="parent folder of the results folders")
+    p.add_argument("--workers", type=int, default=1, help="recordings processed in parallel (processes)")
+    p.add_argument("--config", help="YAML config")
+    p.add_argument("--no-camera", action="store_true")
+    _arch_arg(p)
+    p.set_defaults(func=cmd_batch)
 
     p = sub.add_parser("demo", help="simulate the small demo world, map it, print the summary")
     p.add_argument("--out", default="r2live_demo", help="folder for the recording and the results")

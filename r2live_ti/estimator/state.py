@@ -213,6 +213,12 @@ class FilterState:
         self._P[s, s] = np.asarray(cov, dtype=np.float64).reshape(3, 3)
         self._P = 0.5 * (self._P + self._P.T)
 
+    def repair_psd(self, floor: float = 0.0) -> None:
+        """Project P onto the PSD cone (clip eigenvalues below `floor`); used after a failed check."""
+        w, V = np.linalg.eigh(0.5 * (self._P + self._P.T))
+        P = (V * np.maximum(w, floor)) @ V.T
+        self._P = 0.5 * (P + P.T)
+
     # ---- checks --------------------------------------------------------------------------------
     def check(self) -> CovarianceHealth:
         """Finite and positive-semidefinite checks of P (PSD within psd_tol * max(1, |P|))."""

@@ -1,1 +1,7 @@
+"""Odometry voxel map: `VoxelMap` facade (Taichi kernels or the NumPy reference backend)."""
+from .common import REJECT_REASONS, LidarNormalEquations, UpdateParams
+from .reference import NumpyVoxelMap
+from .voxel_map import BACKENDS, VoxelMap
 
+__all__ = ["VoxelMap", "NumpyVoxelMap", "LidarNormalEquations", "UpdateParams", "REJECT_REASONS",
+           "BACKENDS"]

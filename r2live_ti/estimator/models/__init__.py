@@ -1,1 +1,4 @@
+"""Measurement models of the ESIKF (each returns esikf.NormalEquations at the current iterate)."""
+from .lidar_plane import LidarPlaneModel
 
+__all__ = ["LidarPlaneModel"]

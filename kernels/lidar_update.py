@@ -1,0 +1,270 @@
+"""Fused LiDAR point-to-plane pass: transform, kNN, plane fit, residual, Jacobian, weight, reduction.
+
+One kernel launch per ESIKF iteration (`lidar_pass`). Per point p_I (IMU frame, f32):
+1. p_G = R_GI p_I + p_GI (f64);
+2. K nearest map points over the point's voxel and its neighbours (voxel_hash.knn_topk); reject
+   when fewer than K are found within max_knn_dist_m;
+3. plane fit in closed form: centroid c and covariance (1/K) sum (q - c)(q - c)^T, eigenvalues
+   by the trigonometric method and the smallest eigenvector from cross products of the rows of
+   (C - lambda_min I), all f64 (no ti.sym_eig, which returned a wrong vector on a near-collinear
+   patch); reject collinear (lambda_mid < min_eig_ratio lambda_max) and non-planar patches
+   (lambda_min > max_eig_ratio lambda_mid, or a neighbour farther than plane_max_dist_m);
+4. residual eq. (12): e = n^T (p_G - c), i.e. e = n . p_G + d with d = -n . c; the normal is
+   oriented towards p_GI; reject |e| > max_residual_m;
+5. weight w = 1/sigma^2, eq. (15): sigma^2 = F_p Sigma_n F_p^T with F_p = n^T R_GI and
+   Sigma_n = s_r^2 b b^T + (rho s_b)^2 (I - b b^T) (b unit beam from the LiDAR origin o_I, rho the
+   range), i.e. sigma^2 = s_r^2 cos^2 + (rho s_b)^2 sin^2 of the incidence angle, floored;
+6. Jacobian row (Appendix D, right perturbation): H = [-n^T R_GI [p_I]x, n^T] = [p_I x R^T n, n];
+7. reduction: per chunk of points (one thread each) f64 partial sums of w H^T H (21 unique),
+   w H^T e, count, w e^2 and rejection counts; then a parallel-over-entries, ordered sum over the
+   chunks. The result (NSLOT f64) is written into a caller-supplied array: one device round trip.
+
+The chunking depends only on the number of points, so results are bitwise repeatable.
+Taichi types a bare float literal as the default f32: every inexact literal here is ti.f64(...).
+"""
+import math
+
+import taichi as ti
+
+from .voxel_hash import knn_topk, nd_f32_2, nd_f32_3, nd_f64_1, nd_f64_2, nd_i32_1, nd_i32_2
+
+# layout of the parameter array prm (f64)
+P_R, P_T, P_O = 0, 9, 12            # R_GI row-major (9), p_GI (3), LiDAR origin in I (3)
+P_VOXEL, P_MAXD2, P_PLANE = 15, 16, 17
+P_MINRATIO, P_MAXRATIO = 18, 19
+P_SR2, P_SB2, P_MAXRES, P_SIGFLOOR = 20, 21, 22, 23
+PRM_LEN = 24
+
+# layout of the result array (f64)
+R_A = 0          # 21 upper-triangular entries of A, row-major (i <= j)
+R_B = 21         # 6 entries of b
+R_COUNT = 27     # inliers
+R_SQ = 28        # sum w e^2
+R_REJ = 29       # 4 rejection counts: few_neighbours, degenerate, not_planar, gated
+NSLOT = 33
+DBG_LEN = 8      # debug row: reason, e, n (3), d, w, 0
+
+TRI = tuple((i, j) for i in range(6) for j in range(i, 6))
+_TWO_PI_3 = 2.0 * math.pi / 3.0
+
+
+@ti.func
+def sym3_smallest_eig(c00: ti.f64, c01: ti.f64, c02: ti.f64, c11: ti.f64, c12: ti.f64, c22: ti.f64):
+    """Eigenvalues (ascending) of a symmetric 3x3 matrix and the unit eigenvector of the smallest.
+
+    Trigonometric closed form (f64); ok = 0 when the eigenvector cannot be formed (all eigenvalues
+    equal, or a zero matrix)."""
+    q = (c00 + c11 + c22) / 3.0
+    b00, b11, b22 = c00 - q, c11 - q, c22 - q
+    p1 = c01 * c01 + c02 * c02 + c12 * c12
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+    p = ti.sqrt(p2 / 6.0)
+    lam0, lam1, lam2 = q, q, q
+    n = ti.Vector([0.0, 0.0, 1.0], ti.f64)
+    ok = 0
+    if p > ti.f64(1e-300) and p > ti.f64(1e-13) * ti.abs(q):
+        ip = 1.0 / p
+        a00, a11, a22, a01, a02, a12 = b00 * ip, b11 * ip, b22 * ip, c01 * ip, c02 * ip, c12 * ip
+        det = a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
+        r = ti.min(1.0, ti.max(-1.0, 0.5 * det))
+        phi = ti.acos(r) / 3.0
+        lam2 = q + 2.0 * p * ti.cos(phi)
+        lam0 = q + 2.0 * p * ti.cos(phi + ti.f64(_TWO_PI_3))
+        lam1 = 3.0 * q - lam0 - lam2
+        r0 = ti.Vector([c00 - lam0, c01, c02], ti.f64)
+        r1 = ti.Vector([c01, c11 - lam0, c12], ti.f64)
+        r2 = ti.Vector([c02, c12, c22 - lam0], ti.f64)
+        v01, v02, v12 = r0.cross(r1), r0.cross(r2), r1.cross(r2)
+        n01, n02, n12 = v01.dot(v01), v02.dot(v02), v12.dot(v12)
+        v, nv = v01, n01
+        if n02 > nv:
+            v, nv = v02, n02
+        if n12 > nv:
+            v, nv = v12, n12
+        if nv > 0.0:
+            n = v / ti.sqrt(nv)
+            ok = 1
+    return lam0, lam1, lam2, n, ok
+
+
+@ti.func
+def fit_patch(ppts: ti.template(), bi, K: ti.template()):
+    """Centroid and covariance (1/K) of the K neighbours (pool*N + slot indices), f64."""
+    n_slots = ppts.shape[1]
+    c = ti.Vector([0.0, 0.0, 0.0], ti.f64)
+    for r in ti.static(range(K)):
+        pi, j = bi[r] // n_slots, bi[r] % n_slots
+        c += ti.Vector([ti.f64(ppts[pi, j, 0]), ti.f64(ppts[pi, j, 1]), ti.f64(ppts[pi, j, 2])])
+    c /= K
+    cov = ti.Matrix.zero(ti.f64, 3, 3)
+    for r in ti.static(range(K)):
+        pi, j = bi[r] // n_slots, bi[r] % n_slots
+        d = ti.Vector([ti.f64(ppts[pi, j, 0]), ti.f64(ppts[pi, j, 1]), ti.f64(ppts[pi, j, 2])]) - c
+        cov += d.outer_product(d)
+    cov /= K
+    return c, cov
+
+
+@ti.func
+def plane_max_dist(ppts: ti.template(), bi, c, n, K: ti.template()) -> ti.f64:
+    n_slots = ppts.shape[1]
+    dmax = ti.f64(0.0)
+    for r in ti.static(range(K)):
+        pi, j = bi[r] // n_slots, bi[r] % n_slots
+        d = ti.Vector([ti.f64(ppts[pi, j, 0]), ti.f64(ppts[pi, j, 1]), ti.f64(ppts[pi, j, 2])]) - c
+        dmax = ti.max(dmax, ti.abs(n.dot(d)))
+    return dmax
+
+
+@ti.func
+def point_weight(pI, o, R, n, prm: ti.template()) -> ti.f64:
+    """w = 1/sigma^2 of eq. (15) with the range + bearing point covariance (see module doc)."""
+    ray = pI - o
+    rho2 = ray.dot(ray)
+    cos2 = ti.f64(1.0)
+    if rho2 > ti.f64(1e-18):
+        cs = n.dot(R @ ray)
+        cos2 = ti.min(cs * cs / rho2, 1.0)
+    sig2 = prm[P_SR2] * cos2 + rho2 * prm[P_SB2] * (1.0 - cos2)
+    return 1.0 / ti.max(sig2, prm[P_SIGFLOOR])
+
+
+@ti.func
+def point_row(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), points: ti.template(), prm: ti.template(), i: ti.i32, tmask: ti.i32,
+              R, t, o, K: ti.template(), NB: ti.template()):
+    """(reason, H (6,), e, w, n, d) of point i; reason 0 = inlier, else 1..4 (see R_REJ)."""
+    pI = ti.Vector([ti.f64(points[i, 0]), ti.f64(points[i, 1]), ti.f64(points[i, 2])])
+    pG = R @ pI + t                                                     # 1. transform
+    max_d2 = prm[P_MAXD2]
+    bd, bi = knn_topk(tab, pcount, ppts, tmask, prm[P_VOXEL],
+                      pG[0], pG[1], pG[2], max_d2, K, NB)                # 2. kNN
+    reason = 0
+    e, w, d = ti.f64(ti.math.nan), ti.f64(0.0), ti.f64(0.0)
+    n = ti.Vector([0.0, 0.0, 0.0], ti.f64)
+    H = ti.Vector.zero(ti.f64, 6)
+    if bi[K - 1] < 0 or bd[K - 1] > max_d2:
+        reason = 1
+    else:
+        c, cov = fit_patch(ppts, bi, K)                                 # 3. plane fit
+        lam0, lam1, lam2, nn, ok = sym3_smallest_eig(cov[0, 0], cov[0, 1], cov[0, 2],
+                                                     cov[1, 1], cov[1, 2], cov[2, 2])
+        if lam2 <= ti.f64(1e-12) or lam1 < prm[P_MINRATIO] * lam2:
+            reason = 2
+        elif lam0 > prm[P_MAXRATIO] * lam1 or ok == 0:
+            reason = 3
+        elif plane_max_dist(ppts, bi, c, nn, K) > prm[P_PLANE]:
+            reason = 3
+        else:
+            if nn.dot(t - c) < 0.0:                                     # orient towards p_GI
+                nn = -nn
+            n = nn
+            d = -n.dot(c)
+            e = n.dot(pG) + d                                           # 4. eq. (12)
+            if ti.abs(e) > prm[P_MAXRES]:
+                reason = 4
+            else:
+                w = point_weight(pI, o, R, n, prm)                      # 5. eq. (15)
+                hr = pI.cross(R.transpose() @ n)                        # 6. Appendix D
+                H = ti.Vector([hr[0], hr[1], hr[2], n[0], n[1], n[2]], ti.f64)
+    return reason, H, e, w, n, d
+
+
+@ti.func
+def load_pose(prm: ti.template()):
+    R = ti.Matrix([[prm[P_R + 0], prm[P_R + 1], prm[P_R + 2]],
+                   [prm[P_R + 3], prm[P_R + 4], prm[P_R + 5]],
+                   [prm[P_R + 6], prm[P_R + 7], prm[P_R + 8]]], ti.f64)
+    t = ti.Vector([prm[P_T], prm[P_T + 1], prm[P_T + 2]], ti.f64)
+    o = ti.Vector([prm[P_O], prm[P_O + 1], prm[P_O + 2]], ti.f64)
+    return R, t, o
+
+
+@ti.func
+def reduce_partials(partial: ti.template(), result: ti.template(), n_chunks: ti.i32):
+    for s in range(NSLOT):  # ordered sum over chunks: deterministic
+        tot = ti.f64(0.0)
+        for c in range(n_chunks):
+            tot += partial[c, s]
+        result[s] = tot
+
+
+@ti.kernel
+def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_3,
+               points: nd_f32_2, prm: nd_f64_1, partial: nd_f64_2, result: nd_f64_1, dbg: nd_f64_2,
+               tmask: ti.i32, n_chunks: ti.i32, chunk: ti.i32,
+               K: ti.template(), NB: ti.template(), DEBUG: ti.template()):
+    """The fused pass over points (M, 3) at the pose in prm; sums into result (NSLOT,)."""
+    m = points.shape[0]
+    R, t, o = load_pose(prm)
+    ti.loop_config(block_dim=1)
+    for c in range(n_chunks):
+        acc = ti.Vector.zero(ti.f64, NSLOT)
+        for i in range(c * chunk, ti.min(m, (c + 1) * chunk)):
+            reason, H, e, w, n, d = point_row(tab, pcount, ppts, points, prm, i,
+                                              tmask, R, t, o, K, NB)
+            if reason == 0:
+                for s in ti.static(range(21)):                          # 7. reduction
+                    acc[R_A + s] += w * H[TRI[s][0]] * H[TRI[s][1]]
+                for a in ti.static(range(6)):
+                    acc[R_B + a] += w * H[a] * e
+                acc[R_COUNT] += 1.0
+                acc[R_SQ] += w * e * e
+            else:
+                for r in ti.static(range(1, 5)):
+                    if reason == r:
+                        acc[R_REJ + r - 1] += 1.0
+            if ti.static(DEBUG):
+                dbg[i, 0], dbg[i, 1], dbg[i, 5], dbg[i, 6] = ti.f64(reason), e, d, w
+                dbg[i, 2], dbg[i, 3], dbg[i, 4] = n[0], n[1], n[2]
+        for s in ti.static(range(R_B)):  # (two static loops: Taichi warns above 32 unrolled)
+            partial[c, s] = acc[s]
+        for s in ti.static(range(R_B, NSLOT)):
+            partial[c, s] = acc[s]
+    reduce_partials(partial, result, n_chunks)
+
+
+@ti.kernel
+def plane_fit_batch(nbrs: nd_f32_3, out: nd_f64_2):
+    """Closed-form plane fit of patches (M, K, 3): out (M, 10) = centroid, eigenvalues (ascending),
+    unit normal (smallest eigenvector), ok. Benchmark and parity-test entry point."""
+    for i in range(nbrs.shape[0]):
+        k = nbrs.shape[1]
+        c = ti.Vector([0.0, 0.0, 0.0], ti.f64)
+        for r in range(k):
+            c += ti.Vector([ti.f64(nbrs[i, r, 0]), ti.f64(nbrs[i, r, 1]), ti.f64(nbrs[i, r, 2])])
+        c /= k
+        cov = ti.Matrix.zero(ti.f64, 3, 3)
+        for r in range(k):
+            d = ti.Vector([ti.f64(nbrs[i, r, 0]), ti.f64(nbrs[i, r, 1]), ti.f64(nbrs[i, r, 2])]) - c
+            cov += d.outer_product(d)
+        cov /= k
+        lam0, lam1, lam2, n, ok = sym3_smallest_eig(cov[0, 0], cov[0, 1], cov[0, 2],
+                                                    cov[1, 1], cov[1, 2], cov[2, 2])
+        for a in ti.static(range(3)):
+            out[i, a] = c[a]
+            out[i, 6 + a] = n[a]
+        out[i, 3], out[i, 4], out[i, 5], out[i, 9] = lam0, lam1, lam2, ti.f64(ok)
+
+
+@ti.kernel
+def reduce_rows(H: nd_f64_2, e: nd_f64_1, w: nd_f64_1, partial: nd_f64_2, result: nd_f64_1,
+                n_chunks: ti.i32, chunk: ti.i32):
+    """A = sum w H^T H (upper 21), b = sum w H^T e, count, sum w e^2 from given rows (M, 6).
+    The stand-alone form of step 7 (benchmark and parity tests); same chunked layout."""
+    m = H.shape[0]
+    ti.loop_config(block_dim=1)
+    for c in range(n_chunks):
+        acc = ti.Vector.zero(ti.f64, NSLOT)
+        for i in range(c * chunk, ti.min(m, (c + 1) * chunk)):
+            wi, ei = w[i], e[i]
+            for s in ti.static(range(21)):
+                acc[R_A + s] += wi * H[i, TRI[s][0]] * H[i, TRI[s][1]]
+            for a in ti.static(range(6)):
+                acc[R_B + a] += wi * H[i, a] * ei
+            acc[R_COUNT] += 1.0
+            acc[R_SQ] += wi * ei * ei
+        for s in ti.static(range(R_B)):  # (two static loops: Taichi warns above 32 unrolled)
+            partial[c, s] = acc[s]
+        for s in ti.static(range(R_B, NSLOT)):
+            partial[c, s] = acc[s]
+    reduce_partials(partial, result, n_chunks)

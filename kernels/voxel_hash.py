@@ -1,0 +1,341 @@
+"""Voxel hash map kernels: open addressing (linear probing) over dense arrays, plus a voxel pool.
+
+Storage (allocated once by its owner, r2live_ti.map.voxel_map.TaichiVoxelMap, as ti.ndarray):
+- table, T slots (a power of two >= 2 x capacity): tab (T, 4) i32 = voxel key (3) and value: the
+  voxel's pool index when live, EMPTY (-1) or TOMB (-2); one 16-byte row per probe;
+- pool, C = capacity voxels: pcount (C,) i32, ppts (C, N, 3) f32 points in slot order, pkey (C, 3)
+  i32, palive (C,) i32, pmark (C,) i32 (eviction scratch), pfree (C,) i32 stack of free indices;
+- ctr (numpy i32, CTR_LEN): the counters below, carried between calls by the owner.
+
+Determinism: the only order-dependent steps (claiming table slots and pool indices, returning
+evicted pool indices to the free stack) run in serialized loops, in a fixed order (batch voxels in
+ascending key order; pool indices ascending), so the layout, and not only the content, is a
+deterministic function of the calls. Filling points runs in parallel over voxels, each voxel's
+points in input order by one thread.
+
+Tombstones: eviction marks a table slot TOMB (lookups probe past it; a later claim of an absent
+key reuses the first tombstone of its probe chain). The owner calls `rebuild_table` (re-hash the
+live pool voxels in pool order) when live + tombstones grow past its threshold.
+"""
+import taichi as ti
+
+EMPTY = -1
+TOMB = -2
+
+# counters in ctr (i32 array)
+C_LIVE = 0        # live voxels
+C_FREE_TOP = 1    # number of entries on the free stack
+C_TOMB = 2        # tombstones in the table
+C_INSERTED = 3    # points stored by the last insert
+C_DROPPED = 4     # points of the last insert dropped because no voxel could be claimed
+C_NEW = 5         # voxels created by the last insert
+C_EVICTED = 6     # voxels evicted by the last evict call
+CTR_LEN = 8
+
+nd_i32_1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+nd_i32_2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
+nd_f32_2 = ti.types.ndarray(dtype=ti.f32, ndim=2)
+nd_f32_3 = ti.types.ndarray(dtype=ti.f32, ndim=3)
+nd_f64_1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
+nd_f64_2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
+
+OFFSETS_7 = ((0, 0, 0), (-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1))
+OFFSETS_27 = OFFSETS_7 + tuple((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                               if (i, j, k) not in OFFSETS_7)
+
+
+@ti.func
+def hash_key(kx: ti.i32, ky: ti.i32, kz: ti.i32, tmask: ti.i32) -> ti.i32:
+    """Slot of a voxel key in a table of tmask + 1 (a power of two) slots."""
+    h = (ti.cast(kx, ti.u32) * ti.u32(73856093)) ^ (ti.cast(ky, ti.u32) * ti.u32(19349669)) \
+        ^ (ti.cast(kz, ti.u32) * ti.u32(83492791))
+    h ^= h >> ti.u32(15)
+    return ti.cast(h & ti.cast(tmask, ti.u32), ti.i32)
+
+
+@ti.func
+def find_slot(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti.i32) -> ti.i32:
+    """Table slot holding the live voxel (kx, ky, kz), or -1 (probes past tombstones)."""
+    s = hash_key(kx, ky, kz, tmask)
+    found = -1
+    for _ in range(tmask + 1):
+        v = tab[s, 3]
+        if v == EMPTY:
+            break
+        if v >= 0 and tab[s, 0] == kx and tab[s, 1] == ky and tab[s, 2] == kz:
+            found = s
+            break
+        s = (s + 1) & tmask
+    return found
+
+
+@ti.func
+def find_voxel(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti.i32) -> ti.i32:
+    """Pool index of the live voxel (kx, ky, kz), or -1."""
+    s = hash_key(kx, ky, kz, tmask)
+    found = -1
+    for _ in range(tmask + 1):
+        v = tab[s, 3]
+        if v == EMPTY:
+            break
+        if v >= 0 and tab[s, 0] == kx and tab[s, 1] == ky and tab[s, 2] == kz:
+            found = v
+            break
+        s = (s + 1) & tmask
+    return found
+
+
+@ti.func
+def claim_slot(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti.i32):
+    """(slot, existed, reused_tomb): the key's live slot, or the slot to claim for it (the first
+    tombstone of its probe chain, else the empty slot that ends the chain). Serial use only."""
+    s = hash_key(kx, ky, kz, tmask)
+    first_tomb = -1
+    slot = -1
+    existed = 0
+    for _ in range(tmask + 1):
+        v = tab[s, 3]
+        if v == EMPTY:
+            slot = s
+            break
+        if v == TOMB:
+            if first_tomb < 0:
+                first_tomb = s
+        elif tab[s, 0] == kx and tab[s, 1] == ky and tab[s, 2] == kz:
+            slot = s
+            existed = 1
+            break
+        s = (s + 1) & tmask
+    reused = 0
+    if existed == 0 and first_tomb >= 0:
+        slot = first_tomb
+        reused = 1
+    return slot, existed, reused
+
+
+@ti.kernel
+def insert_batch(tab: nd_i32_2, pcount: nd_i32_1,
+                 ppts: nd_f32_3, pkey: nd_i32_2, palive: nd_i32_1, pfree: nd_i32_1,
+                 bpts: nd_f32_2, bkeys: nd_i32_2, boffs: nd_i32_1, slot_of: nd_i32_1,
+                 ctr: nd_i32_1, tmask: ti.i32, live_limit: ti.i32, min_d2: ti.f64):
+    """Insert points grouped by voxel (bkeys ascending, voxel u owns bpts[boffs[u]:boffs[u+1]]).
+
+    Step 1 (serial, batch order): find or claim each voxel; a new voxel takes the top pool index
+    of the free stack; none is created once `live_limit` voxels are live (slot_of = -1).
+    Step 2 (parallel over voxels): append each point unless the voxel is full or the point lies
+    closer than sqrt(min_d2) to a point stored in the voxel (first come, first kept).
+    """
+    n_slots = ppts.shape[1]
+    ctr[C_INSERTED] = 0
+    ctr[C_DROPPED] = 0
+    ctr[C_NEW] = 0
+    ti.loop_config(serialize=True)
+    for u in range(bkeys.shape[0]):  # 1. claim voxels
+        kx, ky, kz = bkeys[u, 0], bkeys[u, 1], bkeys[u, 2]
+        s, existed, reused = claim_slot(tab, tmask, kx, ky, kz)
+        if existed == 1:
+            slot_of[u] = tab[s, 3]
+        elif ctr[C_LIVE] >= live_limit or ctr[C_FREE_TOP] <= 0 or s < 0:
+            slot_of[u] = -1
+        else:
+            ctr[C_FREE_TOP] -= 1
+            pi = pfree[ctr[C_FREE_TOP]]
+            tab[s, 0], tab[s, 1], tab[s, 2], tab[s, 3] = kx, ky, kz, pi
+            pkey[pi, 0], pkey[pi, 1], pkey[pi, 2] = kx, ky, kz
+            palive[pi] = 1
+            pcount[pi] = 0
+            ctr[C_LIVE] += 1
+            ctr[C_NEW] += 1
+            ctr[C_TOMB] -= reused
+            slot_of[u] = pi
+    for u in range(bkeys.shape[0]):  # 2. fill points
+        pi = slot_of[u]
+        lo, hi = boffs[u], boffs[u + 1]
+        if pi < 0:
+            ti.atomic_add(ctr[C_DROPPED], hi - lo)
+        else:
+            cnt = pcount[pi]
+            added = 0
+            for i in range(lo, hi):
+                if cnt < n_slots:
+                    px, py, pz = ti.f64(bpts[i, 0]), ti.f64(bpts[i, 1]), ti.f64(bpts[i, 2])
+                    keep = 1
+                    for j in range(cnt):
+                        dx = ti.f64(ppts[pi, j, 0]) - px
+                        dy = ti.f64(ppts[pi, j, 1]) - py
+                        dz = ti.f64(ppts[pi, j, 2]) - pz
+                        if dx * dx + dy * dy + dz * dz < min_d2:
+                            keep = 0
+                            break
+                    if keep == 1:
+                        ppts[pi, cnt, 0], ppts[pi, cnt, 1], ppts[pi, cnt, 2] = bpts[i, 0], bpts[i, 1], bpts[i, 2]
+                        cnt += 1
+                        added += 1
+            pcount[pi] = cnt
+            ti.atomic_add(ctr[C_INSERTED], added)
+
+
+@ti.kernel
+def mark_far(pkey: nd_i32_2, palive: nd_i32_1, pmark: nd_i32_1, ctr: nd_i32_1,
+             voxel_size_m: ti.f64, sx: ti.f64, sy: ti.f64, sz: ti.f64, radius_m: ti.f64):
+    """Mark live pool voxels whose centre is farther than radius_m from the sensor (sx, sy, sz)."""
+    ctr[C_EVICTED] = 0
+    r2 = radius_m * radius_m
+    for pi in range(pkey.shape[0]):
+        if palive[pi] == 1:
+            dx = (ti.f64(pkey[pi, 0]) + 0.5) * voxel_size_m - sx
+            dy = (ti.f64(pkey[pi, 1]) + 0.5) * voxel_size_m - sy
+            dz = (ti.f64(pkey[pi, 2]) + 0.5) * voxel_size_m - sz
+            if dx * dx + dy * dy + dz * dz > r2:
+                pmark[pi] = 1
+                ti.atomic_add(ctr[C_EVICTED], 1)
+
+
+@ti.kernel
+def mark_keys(tab: nd_i32_2, pmark: nd_i32_1, ctr: nd_i32_1,
+              keys: nd_i32_2, tmask: ti.i32):
+    """Mark the live voxels listed in keys (M, 3) for eviction (absent keys are ignored)."""
+    ctr[C_EVICTED] = 0
+    for i in range(keys.shape[0]):
+        pi = find_voxel(tab, tmask, keys[i, 0], keys[i, 1], keys[i, 2])
+        if pi >= 0:
+            if ti.atomic_max(pmark[pi], 1) == 0:
+                ti.atomic_add(ctr[C_EVICTED], 1)
+
+
+@ti.kernel
+def evict_marked(tab: nd_i32_2, pcount: nd_i32_1,
+                 pkey: nd_i32_2, palive: nd_i32_1, pmark: nd_i32_1, pfree: nd_i32_1,
+                 ctr: nd_i32_1, tmask: ti.i32):
+    """Evict marked pool voxels: tombstone their table slots (parallel), then push their pool
+    indices on the free stack in ascending order (serial) and clear the marks."""
+    for pi in range(pkey.shape[0]):
+        if pmark[pi] == 1:
+            s = find_slot(tab, tmask, pkey[pi, 0], pkey[pi, 1], pkey[pi, 2])
+            if s >= 0:
+                tab[s, 3] = TOMB
+            palive[pi] = 0
+            pcount[pi] = 0
+    ti.loop_config(serialize=True)
+    for pi in range(pkey.shape[0]):
+        if pmark[pi] == 1:
+            pfree[ctr[C_FREE_TOP]] = pi
+            ctr[C_FREE_TOP] += 1
+            ctr[C_LIVE] -= 1
+            ctr[C_TOMB] += 1
+            pmark[pi] = 0
+
+
+@ti.kernel
+def rebuild_table(tab: nd_i32_2, pkey: nd_i32_2,
+                  palive: nd_i32_1, ctr: nd_i32_1, tmask: ti.i32):
+    """Clear the table and re-hash every live pool voxel, in pool order (drops all tombstones)."""
+    for s in range(tmask + 1):
+        tab[s, 3] = EMPTY
+    ti.loop_config(serialize=True)
+    for pi in range(pkey.shape[0]):
+        if palive[pi] == 1:
+            kx, ky, kz = pkey[pi, 0], pkey[pi, 1], pkey[pi, 2]
+            s, existed, reused = claim_slot(tab, tmask, kx, ky, kz)
+            tab[s, 0], tab[s, 1], tab[s, 2], tab[s, 3] = kx, ky, kz, pi
+    ctr[C_TOMB] = 0
+
+
+@ti.kernel
+def reset_pool(pcount: nd_i32_1, palive: nd_i32_1, pmark: nd_i32_1, pfree: nd_i32_1,
+               tab: nd_i32_2, ctr: nd_i32_1):
+    """Empty map: every pool index free (pops give 0, 1, 2, ...), every table slot EMPTY."""
+    n = pcount.shape[0]
+    for pi in range(n):
+        pcount[pi] = 0
+        palive[pi] = 0
+        pmark[pi] = 0
+        pfree[pi] = n - 1 - pi
+    for s in range(tab.shape[0]):
+        tab[s, 3] = EMPTY
+    for c in range(ctr.shape[0]):
+        ctr[c] = 0
+    ctr[C_FREE_TOP] = n
+
+
+@ti.func
+def box_gap2(qx: ti.f64, qy: ti.f64, qz: ti.f64, kx: ti.i32, ky: ti.i32, kz: ti.i32,
+             voxel_size_m: ti.f64, off: ti.template()) -> ti.f64:
+    """Squared distance from q (in voxel k) to the neighbour voxel k + off (static offset)."""
+    g2 = ti.f64(0.0)
+    q = ti.Vector([qx, qy, qz])
+    k = ti.Vector([kx, ky, kz])
+    for a in ti.static(range(3)):
+        if ti.static(off[a] == -1):
+            g = q[a] - ti.f64(k[a]) * voxel_size_m
+            g2 += g * g
+        elif ti.static(off[a] == 1):
+            g = ti.f64(k[a] + 1) * voxel_size_m - q[a]
+            g2 += g * g
+    return g2
+
+
+@ti.func
+def knn_topk(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), tmask: ti.i32, voxel_size_m: ti.f64, qx: ti.f64, qy: ti.f64,
+             qz: ti.f64, max_d2: ti.f64, K: ti.template(), NB: ti.template()):
+    """The K nearest stored points to q among its voxel and NB - 1 neighbours (NB = 7 or 27).
+
+    Returns (d2 (K,) f64 ascending, inf-padded; idx (K,) i32 = pool * N + slot, -1 padded).
+    Exact over that candidate set: a neighbour voxel is skipped only when its box lies farther
+    than the current K-th distance or than max_d2 (its points could not change the outcome: the
+    caller rejects a point whose K-th neighbour lies beyond max_d2). Ties keep the earlier
+    candidate (own voxel first, then the neighbour order of OFFSETS_7 / OFFSETS_27).
+    """
+    n_slots = ppts.shape[1]
+    bd = ti.Vector([1e300] * K, ti.f64)
+    bi = ti.Vector([-1] * K, ti.i32)
+    kx = ti.cast(ti.floor(qx / voxel_size_m), ti.i32)
+    ky = ti.cast(ti.floor(qy / voxel_size_m), ti.i32)
+    kz = ti.cast(ti.floor(qz / voxel_size_m), ti.i32)
+    offsets = ti.static(OFFSETS_7 if NB == 7 else OFFSETS_27)
+    for o in ti.static(range(NB)):
+        off = ti.static(offsets[o])
+        lim = ti.min(bd[K - 1], max_d2)
+        if box_gap2(qx, qy, qz, kx, ky, kz, voxel_size_m, off) <= lim:
+            pi = find_voxel(tab, tmask, kx + off[0], ky + off[1], kz + off[2])
+            if pi >= 0:
+                for j in range(pcount[pi]):
+                    dx = ti.f64(ppts[pi, j, 0]) - qx
+                    dy = ti.f64(ppts[pi, j, 1]) - qy
+                    dz = ti.f64(ppts[pi, j, 2]) - qz
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < bd[K - 1]:  # stable insertion: equal distances keep their order
+                        idx = pi * n_slots + j
+                        for r in ti.static(range(K - 1, 0, -1)):
+                            if bd[r - 1] > d2:
+                                bd[r] = bd[r - 1]
+                                bi[r] = bi[r - 1]
+                            elif bd[r] > d2:
+                                bd[r] = d2
+                                bi[r] = idx
+                        if bd[0] > d2:
+                            bd[0] = d2
+                            bi[0] = idx
+    return bd, bi
+
+
+@ti.kernel
+def knn_query(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_3,
+              queries: nd_f32_2, out_d: nd_f64_2, out_p: nd_f32_3, tmask: ti.i32,
+              voxel_size_m: ti.f64, K: ti.template(), NB: ti.template()):
+    """kNN of each query: out_d (M, K) distances (m, inf padded), out_p (M, K, 3) (nan padded)."""
+    n_slots = ppts.shape[1]
+    for i in range(queries.shape[0]):
+        bd, bi = knn_topk(tab, pcount, ppts, tmask, voxel_size_m,
+                          ti.f64(queries[i, 0]), ti.f64(queries[i, 1]), ti.f64(queries[i, 2]),
+                          1e300, K, NB)
+        for r in ti.static(range(K)):
+            if bi[r] >= 0:
+                out_d[i, r] = ti.sqrt(bd[r])
+                pi, j = bi[r] // n_slots, bi[r] % n_slots
+                for a in ti.static(range(3)):
+                    out_p[i, r, a] = ppts[pi, j, a]
+            else:
+                out_d[i, r] = ti.math.inf
+                for a in ti.static(range(3)):
+                    out_p[i, r, a] = ti.math.nan

@@ -1,0 +1,379 @@
+"""The LiDAR-inertial(-visual) estimator: records in, state and events out (R2LIVE Section IV).
+
+    est = Estimator(config, calibration, lidar_map)      # lidar_map: r2live_ti.map.VoxelMap
+    est.subscribe(callback)                              # FrameProcessed, MapUpdated, Initialized
+    for rec in source: est.feed_imu(rec) / est.feed_lidar(rec) / est.feed_image(rec)
+    est.finish()
+
+Ordering contract: feed records in stamp order (sources do). A LiDAR scan is stamped at the
+start of its sweep; it is buffered and processed when the first IMU sample stamped at or after
+the scan's END (`LidarScan.end_stamp_ns`) arrives: the state is propagated to the scan end (the
+input interpolated between the two IMU samples that bound it), the scan is deskewed to that time,
+the iterated update runs, the scan is inserted into the map at the updated pose, and only then
+does IMU propagation continue. `finish()` processes scans still waiting at the end of the data
+when the missing IMU span is shorter than imu.max_gap_s (holding the last sample).
+
+Initialisation: IMU samples go to the static initialiser until a resting window is found (see
+imu.StaticInitializer); scans before that are dropped (counted). The first scan after
+initialisation only builds the map.
+
+Time: stamps are int64 ns at the interface; inside, float64 seconds from `t0_ns` (the first
+record fed, unless given). Events carry both.
+
+Camera seam: `feed_image` counts frames and returns; a camera measurement model will plug into
+`esikf.iterated_update` next to the LiDAR model (see `_update_models`).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..config import Config
+from ..errors import CalibrationError, EstimatorError
+from ..types import CameraFrame, ImuSample, LidarScan
+from .deskew import cap_indices, deskew_points, transform_points, voxel_downsample_indices
+from .esikf import UpdateResult, iterated_update
+from .imu import ImuPropagator, StaticInit, StaticInitializer
+from .models.lidar_plane import LidarPlaneModel
+from .state import POSE_NAMES, FilterState, NavState, initial_covariance
+
+log = logging.getLogger(__name__)
+
+
+# ---- events -------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Initialized:
+    stamp_s: float
+    stamp_ns: int
+    R_GI: np.ndarray
+    gyro_bias: np.ndarray
+    accel_bias: np.ndarray
+    accel_norm_m_s2: float
+
+
+@dataclass(frozen=True, eq=False)
+class FrameProcessed:
+    """One processed scan: pose at the scan end, per-stage timings (ms) and health."""
+
+    stamp_s: float
+    stamp_ns: int
+    R_GI: np.ndarray
+    p_GI: np.ndarray
+    v_G: np.ndarray
+    timings: dict
+    health: dict
+    cov_pose: np.ndarray | None = None  # 6x6 [dr_GI, dp_GI] (rad, m)
+    kind: str = "lidar"
+
+
+@dataclass(frozen=True, eq=False)
+class MapUpdated:
+    stamp_s: float
+    points_G: np.ndarray  # (N, 3) float32, the points just inserted
+
+
+def _rigid(T, name: str) -> tuple[np.ndarray, np.ndarray]:
+    M = np.asarray(T, dtype=np.float64)
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        raise CalibrationError(f"calibration {name!r} must be a finite 4x4 matrix, got shape {M.shape}")
+    R = M[:3, :3]
+    if abs(np.linalg.det(R) - 1.0) > 1e-3 or np.abs(R.T @ R - np.eye(3)).max() > 1e-3:
+        raise CalibrationError(f"calibration {name!r}: the rotation part is not a rotation matrix "
+                               f"(det {np.linalg.det(R):.4f}); fix the extrinsic in the calibration/config")
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt, M[:3, 3].copy()
+
+
+@dataclass
+class _Counters:
+    scans_in: int = 0
+    scans_processed: int = 0
+    scans_before_init: int = 0
+    scans_late: int = 0
+    scans_empty: int = 0
+    scans_dropped_at_end: int = 0
+    updates_skipped: int = 0
+    degenerate_frames: int = 0
+    psd_repairs: int = 0
+    images_ignored: int = 0
+
+
+class Estimator:
+    """LiDAR-inertial ESIKF over a voxel map (R2LIVE Section IV); see the module docstring."""
+
+    def __init__(self, config: Config, calibration: dict | None, lidar_map, *, t0_ns: int | None = None):
+        self.cfg = config
+        self.map = lidar_map
+        calib = dict(calibration or {})
+        self.R_IL, self.p_IL = self._extrinsic_IL(calib)
+        self.R_IC, self.p_IC = _rigid(calib["T_IC"], "T_IC") if "T_IC" in calib else (np.eye(3), np.zeros(3))
+        if "gravity_m_s2" in calib:
+            log.info("calibration gravity %.4f m/s^2 (config imu.gravity_m_s2 = %.4f is used)",
+                     float(calib["gravity_m_s2"]), config.imu.gravity_m_s2)
+        self.t0_ns = t0_ns
+        self.fs: FilterState | None = None
+        self.init = StaticInitializer(config.imu)
+        self.prop = ImuPropagator(config.imu)
+        self.counters = _Counters()
+        self._pending: deque[LidarScan] = deque()
+        self._steps: deque = deque(maxlen=int(2.0 * config.imu.rate_hz) + 64)
+        self._subs: list[Callable] = []
+        self._map_built = False
+        self._last_imu_ns: int | None = None
+        self._prop_ms = 0.0
+        self._gap_since_frame = False
+
+    # ---- public API ----------------------------------------------------------------------------
+    def subscribe(self, callback: Callable) -> Callable[[], None]:
+        """Register `callback(event)`; returns a function that unsubscribes it."""
+        self._subs.append(callback)
+        return lambda: self._subs.remove(callback) if callback in self._subs else None
+
+    @property
+    def initialized(self) -> bool:
+        return self.fs is not None
+
+    @property
+    def state(self) -> NavState | None:
+        """Current navigation state (None before initialisation)."""
+        return None if self.fs is None else self.fs.nav
+
+    @property
+    def covariance(self) -> np.ndarray | None:
+        """Copy of the 21x21 error-state covariance (state.LAYOUT order)."""
+        return None if self.fs is None else np.array(self.fs.P)
+
+    @property
+    def pose_covariance(self) -> np.ndarray | None:
+        """6x6 covariance of [dr_GI, dp_GI] (rad, m; right perturbation) for NEES."""
+        return None if self.fs is None else self.fs.marginal(POSE_NAMES)
+
+    def feed_imu(self, s: ImuSample) -> None:
+        """One IMU sample (rad/s, m/s^2, IMU frame). Out-of-order samples are skipped and counted."""
+        t = self._t(s.stamp_ns)
+        if self.fs is None:
+            self._feed_init(s, t)
+            return
+        if t <= self.fs.nav.t_s:
+            self.prop.counters.out_of_order += 1
+            return
+        self.prop.counters.samples += 1
+        while self._pending and self._t(self._pending[0].end_stamp_ns) <= t:
+            self._process_pending(t, s)
+        t0 = time.perf_counter()
+        self._steps.extend(self.prop.propagate_to(self.fs, t, s.gyro_rad_s, s.accel_m_s2))
+        self._prop_ms += (time.perf_counter() - t0) * 1e3
+        self._gap_since_frame |= self.prop.take_gap_flag()
+        self._last_imu_ns = s.stamp_ns
+
+    def feed_lidar(self, scan: LidarScan) -> None:
+        """One LiDAR sweep (LiDAR frame, per-point offsets); processed once IMU reaches its end."""
+        self._t(scan.stamp_ns)
+        self.counters.scans_in += 1
+        if self.fs is None:
+            self.counters.scans_before_init += 1
+            return
+        if scan.num_points == 0:
+            self.counters.scans_empty += 1
+            return
+        if self._t(scan.end_stamp_ns) <= self.fs.nav.t_s:
+            self.counters.scans_late += 1
+            log.warning("scan at %d ns ends before the filter time; skipped (feed records in stamp order)",
+                        scan.stamp_ns)
+            return
+        self._pending.append(scan)
+
+    def feed_image(self, frame: CameraFrame) -> None:
+        """Camera seam: images are counted and not used yet (LIO only)."""
+        self._t(frame.stamp_ns)
+        self.counters.images_ignored += 1
+
+    def finish(self) -> None:
+        """Process scans still waiting for IMU when the data ends (short extrapolation only)."""
+        while self._pending and self.fs is not None:
+            scan = self._pending[0]
+            if self._t(scan.end_stamp_ns) - self.fs.nav.t_s > self.cfg.imu.max_gap_s:
+                self._pending.popleft()
+                self.counters.scans_dropped_at_end += 1
+                continue
+            g, a = self.prop.last_input
+            self._process_pending(self._t(scan.end_stamp_ns), ImuSample(scan.end_stamp_ns, g, a))
+        self.counters.scans_dropped_at_end += len(self._pending)
+        self._pending.clear()
+
+    def summary(self) -> dict:
+        """Run counters for the report."""
+        c = dict(vars(self.counters))
+        c["imu"] = dict(vars(self.prop.counters))
+        c["initialized"] = self.initialized
+        c["map"] = {"voxels": int(getattr(self.map, "num_voxels", 0)),
+                    "points": int(getattr(self.map, "num_points", 0))}
+        return c
+
+    # ---- internals -----------------------------------------------------------------------------
+    def _t(self, stamp_ns: int) -> float:
+        if self.t0_ns is None:
+            self.t0_ns = int(stamp_ns)
+        return (int(stamp_ns) - self.t0_ns) * 1e-9
+
+    def _extrinsic_IL(self, calib: dict) -> tuple[np.ndarray, np.ndarray]:
+        if "T_IL" in calib:
+            return _rigid(calib["T_IL"], "T_IL")
+        T = np.eye(4)
+        T[:3, :3] = np.asarray(self.cfg.lidar.extrinsic_R_IL, np.float64)
+        T[:3, 3] = np.asarray(self.cfg.lidar.extrinsic_p_IL, np.float64)
+        return _rigid(T, "lidar.extrinsic_R_IL/extrinsic_p_IL")
+
+    def _emit(self, event) -> None:
+        for cb in list(self._subs):
+            cb(event)
+
+    def _feed_init(self, s: ImuSample, t: float) -> None:
+        res = self.init.add(t, s.gyro_rad_s, s.accel_m_s2)
+        if res is not None:
+            self._start(res, s.stamp_ns)
+
+    def _start(self, res: StaticInit, stamp_ns: int) -> None:
+        f = self.cfg.filter
+        nav = NavState(res.R_GI, np.zeros(3), self.R_IC, self.p_IC, np.zeros(3), res.gyro_bias,
+                       res.accel_bias, res.t_s)
+        P0 = initial_covariance(f.init_pos_std_m, f.init_rot_std_rad, f.init_vel_std_m_s, f.init_gyro_bias_std,
+                                f.init_accel_bias_std, f.init_ext_rot_std_rad, f.init_ext_pos_std_m)
+        self.fs = FilterState(nav, P0)
+        if not f.estimate_extrinsic:
+            self.fs.set_block("r_IC", np.zeros((3, 3)))
+            self.fs.set_block("p_IC", np.zeros((3, 3)))
+        self.prop.reset(res.gyro, res.accel)
+        self._last_imu_ns = stamp_ns
+        log.info("initialised at t=%.3f s from %d resting samples (|a| = %.3f m/s^2)", res.t_s,
+                 res.n_samples, res.accel_norm_m_s2)
+        self._emit(Initialized(res.t_s, stamp_ns, res.R_GI, res.gyro_bias, res.accel_bias, res.accel_norm_m_s2))
+
+    def _process_pending(self, t_next: float, s_next: ImuSample) -> None:
+        """Propagate to the first pending scan's end (input interpolated toward s_next), process it."""
+        scan = self._pending.popleft()
+        t_end = self._t(scan.end_stamp_ns)
+        t0 = time.perf_counter()
+        g, a = self.prop.input_at(t_end, self.fs.nav.t_s, t_next, s_next.gyro_rad_s, s_next.accel_m_s2)
+        self._steps.extend(self.prop.propagate_to(self.fs, t_end, g, a))
+        self._prop_ms += (time.perf_counter() - t0) * 1e3
+        self._gap_since_frame |= self.prop.take_gap_flag()
+        self._process_scan(scan, t_end)
+
+    # ---- one scan ------------------------------------------------------------------------------
+    def _process_scan(self, scan: LidarScan, t_end: float) -> None:
+        tm: dict[str, float] = {"propagate": self._prop_ms}
+        self._prop_ms = 0.0
+        t_start = time.perf_counter()
+        # 1. preprocess: stride, finite, LiDAR -> IMU frame, downsample
+        pts_I, t_pts = self._preprocess(scan)
+        t1 = time.perf_counter()
+        tm["preprocess"] = (t1 - t_start) * 1e3
+        # 2. deskew to the scan end
+        nav = self.fs.nav
+        if self.cfg.lidar.deskew:
+            pts_I = deskew_points(pts_I, t_pts, list(self._steps), nav.R_GI, nav.p_GI)
+        self._steps.clear()
+        t2 = time.perf_counter()
+        tm["deskew"] = (t2 - t1) * 1e3
+        health = {"n_points_raw": scan.num_points, "n_points": int(pts_I.shape[0]),
+                  "imu_gap": bool(self._gap_since_frame)}
+        self._gap_since_frame = False
+        # 3. iterated update (the first scan after initialisation only builds the map)
+        result = None
+        if self._map_built:
+            result = self._update(pts_I, health)
+        t3 = time.perf_counter()
+        tm["update"] = (t3 - t2) * 1e3
+        # 4. map: insert at the updated pose, evict far voxels
+        self._map_step(pts_I, t_end, health, result, tm)
+        tm["total"] = (time.perf_counter() - t_start) * 1e3 + tm["propagate"]
+        self._finish_frame(scan, t_end, tm, health)
+
+    def _preprocess(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray]:
+        lc = self.cfg.lidar
+        p_L = scan.points_xyz[::lc.point_stride]
+        dt = scan.time_offset_s[::lc.point_stride]
+        ok = np.all(np.isfinite(p_L), axis=1) & np.isfinite(dt)
+        p_L, dt = p_L[ok], dt[ok]
+        keep = voxel_downsample_indices(p_L, lc.downsample_voxel_m)
+        p_I = transform_points(self.R_IL, self.p_IL, p_L[keep])
+        t = self._t(scan.stamp_ns) + dt[keep].astype(np.float64)
+        return p_I, t
+
+    def _update_models(self, pts_I: np.ndarray) -> list:
+        """The measurement models of this frame (camera models will join here)."""
+        lc = self.cfg.lidar
+        sel = cap_indices(pts_I.shape[0], lc.max_points_per_update)
+        return [LidarPlaneModel(self.map, pts_I[sel].astype(np.float32), self.cfg.filter.min_lidar_inliers,
+                                origin_I=self.p_IL)]
+
+    def _update(self, pts_I: np.ndarray, health: dict) -> UpdateResult:
+        f = self.cfg.filter
+        models = self._update_models(pts_I)
+        res = iterated_update(self.fs, models, f.max_iterations, f.convergence_eps)
+        lid = models[0]
+        health.update(iterations=res.iterations, converged=res.converged, dx_max=res.dx_max,
+                      updated=res.updated, too_few_correspondences=bool(lid.too_few or not res.updated),
+                      n_queried=int(lid.points_I.shape[0]))
+        raw = lid.last_raw
+        health["n_inliers"] = int(raw.n_inliers) if raw is not None else 0
+        if not res.updated:
+            self.counters.updates_skipped += 1
+            return res
+        health.update(nis=res.nis, nis_dof=res.nis_dof, nis_per_dof=res.nis / max(res.nis_dof, 1),
+                      correction_rot_rad=float(np.linalg.norm(res.correction[0:3])),
+                      correction_pos_m=float(np.linalg.norm(res.correction[3:6])))
+        self._information_health(res, health)
+        return res
+
+    def _information_health(self, res: UpdateResult, health: dict) -> None:
+        A = res.last["lidar"].A
+        eig = np.linalg.eigvalsh(0.5 * (A + A.T))
+        Ap = A[3:6, 3:6]
+        pe = np.linalg.eigvalsh(0.5 * (Ap + Ap.T))
+        health.update(info_min_eig=float(eig[0]), info_pos_eig=pe, info_pos_axes=np.diag(Ap).copy(),
+                      degenerate=bool(pe[0] < self.cfg.filter.degenerate_min_info))
+        self.counters.degenerate_frames += int(health["degenerate"])
+
+    def _map_step(self, pts_I, t_end, health, result, tm) -> None:
+        t0 = time.perf_counter()
+        nav = self.fs.nav
+        insert = result is None or result.updated or self.map.num_points < 10 * max(1, self.cfg.filter.min_lidar_inliers)
+        pts_G = transform_points(nav.R_GI, nav.p_GI, pts_I).astype(np.float32)
+        n_ins = int(self.map.insert(pts_G, nav.p_GI)) if insert and pts_G.shape[0] else 0
+        self._map_built = self._map_built or n_ins > 0 or self.map.num_points > 0
+        t1 = time.perf_counter()
+        tm["map_insert"] = (t1 - t0) * 1e3
+        every = self.cfg.filter.map_evict_every_scans
+        if every and (self.counters.scans_processed + 1) % every == 0:
+            self.map.evict_far(nav.p_GI)
+        tm["evict"] = (time.perf_counter() - t1) * 1e3
+        health.update(n_inserted=n_ins, map_points=int(self.map.num_points), map_voxels=int(self.map.num_voxels))
+        if n_ins:
+            self._emit(MapUpdated(t_end, pts_G))
+
+    def _finish_frame(self, scan: LidarScan, t_end: float, tm: dict, health: dict) -> None:
+        ch = self.fs.check()
+        if not ch.finite or not self.fs.nav.is_finite():
+            raise EstimatorError(f"the filter diverged at t = {t_end:.3f} s (non-finite state or covariance); "
+                                 "check the IMU noise parameters and the LiDAR extrinsic")
+        if not ch.psd:
+            self.fs.repair_psd()
+            self.counters.psd_repairs += 1
+        health.update(cov_finite=ch.finite, cov_psd=ch.psd, cov_min_eig=ch.min_eig,
+                      pos_std_m=self.fs.std("p_GI"), diverged=bool(not ch.psd),
+                      imu_out_of_order=self.prop.counters.out_of_order)
+        self.counters.scans_processed += 1
+        nav = self.fs.nav
+        self._emit(FrameProcessed(t_end, scan.end_stamp_ns, nav.R_GI, nav.p_GI, nav.v_G, tm, health,
+                                  cov_pose=self.fs.marginal(POSE_NAMES)))
+
+
+__all__ = ["Estimator", "FrameProcessed", "MapUpdated", "Initialized"]
