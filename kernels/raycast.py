@@ -7,11 +7,15 @@ Data layout (all Taichi ndarrays owned by r2live_ti.sim.raycast.RayCaster, built
 - texi  (Q, 2)  i32: texture kind, texture seed
 - cell_start (C + 1,) i32 and items (E,) i32: CSR list of the quads overlapping each grid cell,
   cell index = (ix * ny + iy) * nz + iz
+- skip (C,) i32: Chebyshev distance (in cells) from each cell to the nearest non-empty cell
 - gridf (6,) f64: grid origin xyz and cell sizes hx, hy, hz; gridi (3,) i32: nx, ny, nz
 
 Traversal is Amanatides-Woo 3-D DDA: the ray is clipped to the grid box, then visits cells in
 order; the nearest hit in (tmin, tmax) is kept and the walk stops as soon as that hit lies before
 the current cell's exit distance (a quad spanning several cells is tested in each, harmless).
+Empty-space skipping: in an empty cell whose nearest non-empty cell is k >= 2 cells away
+(Chebyshev), every point within (k - 1) * min(h) of the cell entry point is in empty cells, so the
+walk jumps that far along the ray and restarts the DDA there (sky and open-air rays).
 Quads are two-sided. Geometry is f64 (LiDAR points must lie on surfaces to < 1e-4 m at 100 m
 ranges); textures are f32. Texture kinds and formulas mirror r2live_ti/sim/textures.py exactly
 (the NumPy reference; the parity test compares them).
@@ -225,8 +229,16 @@ def _axis_init(o: ti.f64, d: ti.f64, lo: ti.f64, h: ti.f64, i: ti.i32):
 
 
 @ti.func
-def trace(geo: ti.template(), cell_start: ti.template(), items: ti.template(), gridf: ti.template(),
-          gridi: ti.template(), o: vec3d, d: vec3d, tmin: ti.f64, tmax: ti.f64):
+def _cell_of(p: vec3d, lo: vec3d, hx: ti.f64, hy: ti.f64, hz: ti.f64, nx: ti.i32, ny: ti.i32, nz: ti.i32):
+    ix = ti.min(ti.max(ti.cast(ti.floor((p[0] - lo[0]) / hx), ti.i32), 0), nx - 1)
+    iy = ti.min(ti.max(ti.cast(ti.floor((p[1] - lo[1]) / hy), ti.i32), 0), ny - 1)
+    iz = ti.min(ti.max(ti.cast(ti.floor((p[2] - lo[2]) / hz), ti.i32), 0), nz - 1)
+    return ix, iy, iz
+
+
+@ti.func
+def trace(geo: ti.template(), cell_start: ti.template(), items: ti.template(), skip: ti.template(),
+          gridf: ti.template(), gridi: ti.template(), o: vec3d, d: vec3d, tmin: ti.f64, tmax: ti.f64):
     """Nearest hit of the ray o + t d (|d| = 1) with t in (tmin, tmax): returns (t, quad id | -1)."""
     lo = vec3d(gridf[0], gridf[1], gridf[2])
     hx, hy, hz = gridf[3], gridf[4], gridf[5]
@@ -239,17 +251,27 @@ def trace(geo: ti.template(), cell_start: ti.template(), items: ti.template(), g
     if s[0] <= s[1]:
         t_end = s[1]
         # 2. entry cell and DDA state
-        pe = o + d * s[0]
-        ix = ti.min(ti.max(ti.cast(ti.floor((pe[0] - lo[0]) / hx), ti.i32), 0), nx - 1)
-        iy = ti.min(ti.max(ti.cast(ti.floor((pe[1] - lo[1]) / hy), ti.i32), 0), ny - 1)
-        iz = ti.min(ti.max(ti.cast(ti.floor((pe[2] - lo[2]) / hz), ti.i32), 0), nz - 1)
+        t_cur = s[0]
+        hmin = ti.min(hx, ti.min(hy, hz))
+        ix, iy, iz = _cell_of(o + d * t_cur, lo, hx, hy, hz, nx, ny, nz)
         sx, tx, dx = _axis_init(o[0], d[0], lo[0], hx, ix)
         sy, ty, dy = _axis_init(o[1], d[1], lo[1], hy, iy)
         sz, tz, dz = _axis_init(o[2], d[2], lo[2], hz, iz)
         # 3. walk the cells, testing their quads
         while True:
             cell = (ix * ny + iy) * nz + iz
-            for k in range(cell_start[cell], cell_start[cell + 1]):
+            k0, k1 = cell_start[cell], cell_start[cell + 1]
+            if k0 == k1 and skip[cell] >= 2:
+                # 3a. empty-space jump, then restart the DDA from the new point
+                t_cur = t_cur + (skip[cell] - 1) * hmin * 0.999
+                if t_cur >= t_end:
+                    break
+                ix, iy, iz = _cell_of(o + d * t_cur, lo, hx, hy, hz, nx, ny, nz)
+                sx, tx, dx = _axis_init(o[0], d[0], lo[0], hx, ix)
+                sy, ty, dy = _axis_init(o[1], d[1], lo[1], hy, iy)
+                sz, tz, dz = _axis_init(o[2], d[2], lo[2], hz, iz)
+                continue
+            for k in range(k0, k1):
                 q = items[k]
                 nrm = _row3(geo, q, 9)
                 den = nrm.dot(d)
@@ -265,6 +287,7 @@ def trace(geo: ti.template(), cell_start: ti.template(), items: ti.template(), g
             t_exit = ti.min(tx, ti.min(ty, tz))
             if best <= t_exit or t_exit >= t_end:
                 break
+            t_cur = t_exit
             if tx <= ty and tx <= tz:
                 ix += sx
                 tx += dx
@@ -305,7 +328,8 @@ def shade_hit(geo: ti.template(), texf: ti.template(), texi: ti.template(), q: t
 @ti.kernel
 def cast_rays(geo: ti.types.ndarray(dtype=ti.f64, ndim=2), texf: ti.types.ndarray(dtype=ti.f32, ndim=2),
               texi: ti.types.ndarray(dtype=ti.i32, ndim=2), cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-              items: ti.types.ndarray(dtype=ti.i32, ndim=1), gridf: ti.types.ndarray(dtype=ti.f64, ndim=1),
+              items: ti.types.ndarray(dtype=ti.i32, ndim=1), skip: ti.types.ndarray(dtype=ti.i32, ndim=1),
+              gridf: ti.types.ndarray(dtype=ti.f64, ndim=1),
               gridi: ti.types.ndarray(dtype=ti.i32, ndim=1), origins: ti.types.ndarray(dtype=ti.f64, ndim=2),
               dirs: ti.types.ndarray(dtype=ti.f64, ndim=2), tmin: ti.f64, tmax: ti.f64, footprint_rad: ti.f32,
               out_t: ti.types.ndarray(dtype=ti.f64, ndim=1), out_sid: ti.types.ndarray(dtype=ti.i32, ndim=1),
@@ -314,7 +338,7 @@ def cast_rays(geo: ti.types.ndarray(dtype=ti.f64, ndim=2), texf: ti.types.ndarra
     for i in range(origins.shape[0]):
         o = vec3d(origins[i, 0], origins[i, 1], origins[i, 2])
         d = vec3d(dirs[i, 0], dirs[i, 1], dirs[i, 2])
-        t, q = trace(geo, cell_start, items, gridf, gridi, o, d, tmin, tmax)
+        t, q = trace(geo, cell_start, items, skip, gridf, gridi, o, d, tmin, tmax)
         out_sid[i] = q
         if q >= 0:
             rgb, cosi = shade_hit(geo, texf, texi, q, o, d, t, footprint_rad)
@@ -345,7 +369,8 @@ def _to_dn(x: ti.f32) -> ti.u8:
 @ti.kernel
 def render_pinhole(geo: ti.types.ndarray(dtype=ti.f64, ndim=2), texf: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    texi: ti.types.ndarray(dtype=ti.i32, ndim=2), cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                   items: ti.types.ndarray(dtype=ti.i32, ndim=1), gridf: ti.types.ndarray(dtype=ti.f64, ndim=1),
+                   items: ti.types.ndarray(dtype=ti.i32, ndim=1), skip: ti.types.ndarray(dtype=ti.i32, ndim=1),
+              gridf: ti.types.ndarray(dtype=ti.f64, ndim=1),
                    gridi: ti.types.ndarray(dtype=ti.i32, ndim=1), rays_c: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    pose: ti.types.ndarray(dtype=ti.f64, ndim=1), shading: ti.types.ndarray(dtype=ti.f32, ndim=1),
                    max_range: ti.f64, seed: ti.i32, colour: ti.template(),
@@ -365,7 +390,7 @@ def render_pinhole(geo: ti.types.ndarray(dtype=ti.f64, ndim=2), texf: ti.types.n
                   pose[3] * dc[0] + pose[4] * dc[1] + pose[5] * dc[2],
                   pose[6] * dc[0] + pose[7] * dc[1] + pose[8] * dc[2])
         d = d / d.norm()
-        t, q = trace(geo, cell_start, items, gridf, gridi, o, d, 1e-6, max_range)
+        t, q = trace(geo, cell_start, items, skip, gridf, gridi, o, d, 1e-6, max_range)
         rad = vec3f(shading[5], shading[6], shading[7])
         if q >= 0:
             alb, _cosi = shade_hit(geo, texf, texi, q, o, d, t, shading[0])

@@ -60,6 +60,7 @@ class IoConfig:
     lidar_max_range_m: float = param(200.0, "m", "points farther than this are dropped", min=0.0)
     max_time_jump_s: float = param(1.0, "s", "a forward jump in a stream's stamps larger than this is reported as a time jump", min=0.0)
     max_message_bytes: int = param(256 * 1024 * 1024, "bytes", "messages declaring more data than this are rejected as damaged", min=1)
+    lidar_sweep_s: float = param(0.1, "s", "sweep period assumed when per-point time is synthesised from azimuth", min=0.001)
 
 
 @dataclass(frozen=True)

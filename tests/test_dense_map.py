@@ -43,7 +43,7 @@ def _reference(batches, voxel=VOXEL):
     return xyz, n, rgb, inten
 
 
-def _batches(seed=0, n_batches=6, n=1500, span=3.0):
+def _batches(seed=0, n_batches=6, n=1500, span=2.0):
     rng = np.random.default_rng(seed)
     out = []
     for b in range(n_batches):
@@ -88,7 +88,10 @@ def test_voxel_means_match_reference(tmp_path, budget):
     np.testing.assert_array_equal(has, np.isfinite(r_rgb[idx, 0]))
     np.testing.assert_array_equal(rgb[has], np.rint(r_rgb[idx][has]).astype(np.uint8))
     assert np.all(rgb[~has] == 0)
-    np.testing.assert_allclose(inten, r_int[idx], rtol=1e-5)
+    has_i = np.isfinite(r_int[idx])
+    assert 0 < has_i.sum() < len(has_i)
+    np.testing.assert_allclose(inten[has_i], r_int[idx][has_i], rtol=1e-5)
+    assert np.all(inten[~has_i] == 0)  # voxels whose points had no intensity export 0
 
 
 def test_memory_stays_bounded_on_a_long_stream(tmp_path):
@@ -138,7 +141,7 @@ def test_finalize_ply_read_by_open3d_with_height_colours(tmp_path):
     np.testing.assert_array_equal(ply.rgb[has], rgb_i[idx][has])  # camera colours kept
     lo, hi = out["height_range_m"]
     z = ply.xyz[~has, 2]
-    assert -3.0 < lo < -2.5 and 2.5 < hi < 3.0  # 1st/99th percentile of uniform z in [-3, 3]
+    assert -2.0 <= lo < -1.8 and 1.8 < hi <= 2.01  # 1st/99th percentile of z in [-2, 2.01]
     np.testing.assert_array_equal(ply.rgb[~has], height_colours(z, lo, hi))
     low, high = ply.rgb[~has][z <= lo], ply.rgb[~has][z >= hi]
     assert np.all(low == [48, 18, 59]) and np.all(high == [122, 4, 3])  # the ramp's two ends (turbo)
@@ -224,7 +227,7 @@ def test_damaged_segment_is_skipped_and_counted(tmp_path):
     dm = DenseMap(None, tmp_path / "t", voxel_m=VOXEL, tile_m=TILE, max_tiles=1)
     _feed(dm, _batches(seed=6, n_batches=2))
     dm.flush()
-    segs = sorted((tmp_path / "t").glob("tile_*.npz"))
+    segs = sorted((tmp_path / "t").glob("tile_*.npy"))
     segs[0].write_bytes(segs[0].read_bytes()[:100])
     ro = DenseMap.open(tmp_path / "t")
     out = ro.export(tmp_path / "m.ply")

@@ -28,9 +28,13 @@ def _u(t):
 
 
 def pose(t):
+    """Exact pose at time(s) t: (R (3,3), p (3,)) for a scalar, (R (N,3,3), p (N,3)) for arrays."""
+    t = np.asarray(t, np.float64)
     u = _u(t)
-    p = np.array([3.0 * np.sin(0.35 * u), 2.0 * (1.0 - np.cos(0.35 * u)), 1.2 + 0.15 * np.sin(0.8 * u)])
-    R = exp_so3([0.0, 0.0, 0.35 * u + 0.2]) @ exp_so3([0.05 * np.sin(1.3 * u), 0.04 * np.sin(0.9 * u), 0.0])
+    z = np.zeros_like(u)
+    p = np.stack([3.0 * np.sin(0.35 * u), 2.0 * (1.0 - np.cos(0.35 * u)), 1.2 + 0.15 * np.sin(0.8 * u)], -1)
+    R = exp_so3(np.stack([z, z, 0.35 * u + 0.2], -1)) @ exp_so3(
+        np.stack([0.05 * np.sin(1.3 * u), 0.04 * np.sin(0.9 * u), z], -1))
     return R, p
 
 
@@ -58,17 +62,15 @@ def make_scan(t0, rng, n=3000, T=0.1, noise_m=0.01):
     az = 2 * np.pi * 10.0 * t_off * 1.0 + rng.uniform(0, 0.01, n)  # one turn per sweep
     el = np.deg2rad(rng.choice(np.linspace(-25, 25, 16), n))
     d_L = np.c_[np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
-    pts = np.empty((n, 3))
-    for j in range(n):  # each point from the pose at its own time
-        R, p = pose(t0 + t_off[j])
-        R_GL, p_GL = R @ R_IL, p + R @ P_IL
-        d_G = R_GL @ d_L[j]
-        r = ray_box(p_GL[None], d_G[None])[0] + rng.normal() * noise_m
-        pts[j] = r * d_L[j]
+    R, p = pose(t0 + t_off)                       # each point from the pose at its own time
+    o_G = p + R @ P_IL
+    d_G = np.einsum("nij,jk,nk->ni", R, R_IL, d_L)
+    r = ray_box(o_G, d_G) + rng.normal(size=n) * noise_m
+    pts = r[:, None] * d_L
     return pts.astype(np.float32), t_off.astype(np.float32)
 
 
-def records(duration_s, seed=0, imu_rate=200.0, lidar_rate=10.0, lidar_gap=None):
+def records(duration_s, seed=0, imu_rate=200.0, lidar_rate=10.0, lidar_gap=None, lidar=True):
     """(stamp_ns, record) in stamp order; IMU with white noise and constant biases."""
     rng = np.random.default_rng(seed)
     cfg = Config().imu
@@ -80,7 +82,7 @@ def records(duration_s, seed=0, imu_rate=200.0, lidar_rate=10.0, lidar_gap=None)
         w = w + bg + rng.normal(size=3) * cfg.gyro_noise_density * np.sqrt(imu_rate)
         a = a + ba + rng.normal(size=3) * cfg.accel_noise_density * np.sqrt(imu_rate)
         out.append((int(round(t * 1e9)), 0, ImuSample(int(round(t * 1e9)), w, a)))
-    for k in range(int(duration_s * lidar_rate)):
+    for k in range(int(duration_s * lidar_rate) if lidar else 0):
         t = k / lidar_rate
         if lidar_gap and lidar_gap[0] <= t < lidar_gap[1]:
             continue
@@ -185,7 +187,7 @@ def test_lidar_blackout_recovers():
 
 
 def test_out_of_order_imu_is_skipped_and_counted():
-    recs = records(3.0, seed=4)
+    recs = records(3.0, seed=4, lidar=False)
     imu = [r for r in recs if isinstance(r, ImuSample)]
     cfg = small_cfg()
     est = Estimator(cfg, {}, VoxelMap(cfg.map, cfg.lidar, backend="numpy"))

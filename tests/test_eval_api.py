@@ -64,3 +64,17 @@ def test_export_module_reexports_writers(tmp_path):
     write_euroc_csv(est, tmp_path / "e.csv")
     assert len((tmp_path / "k.txt").read_text().splitlines()) == 10
     assert export_traj.write_tum is write_tum
+
+
+def test_kitti_files_without_times_are_matched_by_index(tmp_path):
+    from r2live_ti.eval import write_kitti
+    est, gt = _pair(200)
+    write_kitti(est, tmp_path / "est.txt")
+    write_kitti(gt, tmp_path / "gt.txt")
+    r = evaluate_files(tmp_path / "est.txt", tmp_path / "gt.txt", align="se3")
+    assert r["matched"] == 200
+    direct = evaluate(Trajectory(gt.stamps_s, est.p, est.quat_xyzw), gt, align="se3")
+    assert r["ate_rmse_m"] == pytest.approx(direct["ate_rmse_m"], rel=1e-9)
+    write_kitti(gt.subset(np.arange(150)), tmp_path / "short.txt")
+    with pytest.raises(ValueError, match="index"):
+        evaluate_files(tmp_path / "est.txt", tmp_path / "short.txt")

@@ -1,7 +1,6 @@
 """ATE/RPE of r2live_ti.eval against evo (test-only oracle) on real published trajectories."""
 import copy
 
-import numpy as np
 import pytest
 
 from r2live_ti.eval import associate_trajectories, evaluate_files, read_trajectory, rpe_delta
@@ -89,3 +88,28 @@ def test_rpe_frames_matches_evo(evo_dir):
             assert ours["n"] == len(m.error)
             assert ours["rmse"] == pytest.approx(st["rmse"], rel=1e-6, abs=1e-9)
             assert ours["mean"] == pytest.approx(st["mean"], rel=1e-6, abs=1e-9)
+
+
+@pytest.mark.slow
+def test_ros1_bag_route_matches_evo(evo_dir):
+    """read_trajectory on a ROS1 bag (PoseStamped topics via open_source) vs evo's bag reader."""
+    pytest.importorskip("rosbags.rosbag1")
+    from rosbags.rosbag1 import Reader
+
+    bag = evo_dir / "ROS_example.bag"
+    try:
+        gt = read_trajectory(bag, topic="groundtruth")
+        est = read_trajectory(bag, topic="ORB-SLAM")
+    except Exception as exc:  # the bag source is another helper's; say so instead of failing here
+        if "not a recognised recording" in str(exc):
+            pytest.skip(f"no ROS1 bag source registered yet: {exc}")
+        raise
+    with Reader(bag) as r:
+        ref = file_interface.read_bag_trajectory(r, "groundtruth")
+        e = file_interface.read_bag_trajectory(r, "ORB-SLAM")
+    assert (len(gt), len(est)) == (ref.num_poses, e.num_poses) == (12765, 8362)
+    stats, n = _evo_ape(ref, e, True)
+    from r2live_ti.eval import evaluate
+    res = evaluate(est, gt, align="sim3")
+    assert res["matched"] == n
+    assert res["ate_rmse_m"] == pytest.approx(stats["rmse"], rel=1e-6)

@@ -170,3 +170,21 @@ def test_recording_route_reads_poses_from_a_source(shared_data):
     t = read_trajectory(folder, fmt="source")
     assert len(t) > 10 and t.meta["format"] == "source"
     assert np.all(np.diff(t.stamps_ns) > 0)
+
+
+def test_mcap_route_reads_ground_truth_poses(tmp_path):
+    """A small ROS2 MCAP with IMU and ground-truth poses -> read_trajectory(.mcap)."""
+    mw = pytest.importorskip("r2live_ti.io.mcap_writer", reason="the MCAP writer is another helper's module")
+    from r2live_ti.types import ImuSample
+    rng = np.random.default_rng(5)
+    poses = [PoseStamped(10_000 + i * 5_000_000, rng.normal(size=3), Rotation.random(random_state=i).as_quat(),
+                         v_GI=rng.normal(size=3)) for i in range(30)]
+    with mw.Ros2McapWriter(tmp_path / "t.mcap") as w:
+        for p in poses:
+            w.write("/imu", ImuSample(p.stamp_ns, [0, 0, 0], [0, 0, 9.81]))
+            w.write("/ground_truth", p)
+    t = read_trajectory(tmp_path / "t.mcap")
+    assert t.meta["format"] == "source" and len(t) == 30
+    np.testing.assert_array_equal(t.stamps_ns, [p.stamp_ns for p in poses])
+    np.testing.assert_allclose(t.p, [p.p_GI for p in poses], atol=1e-12)
+    np.testing.assert_allclose(t.rotations, Rotation.from_quat([p.quat_GI_xyzw for p in poses]).as_matrix(), atol=1e-12)

@@ -136,3 +136,16 @@ def test_out_of_order_samples_and_gaps():
     # a regular step does not flag a gap
     prop.propagate_to(fs, 0.505, *still)
     assert not prop.take_gap_flag()
+
+
+def test_fast_scalar_helpers_match_geometry():
+    from r2live_ti.estimator.imu import _exp_jr3, _skew3
+    from r2live_ti.geometry import jr, skew
+
+    rng = np.random.default_rng(13)
+    for scale in (1e-9, 1e-5, 1e-3, 0.1, 1.0, 3.0):
+        r = rng.normal(size=3) * scale
+        E, J = _exp_jr3(r)
+        np.testing.assert_allclose(E, exp_so3(r), atol=1e-14)
+        np.testing.assert_allclose(J, jr(r), atol=1e-13)
+        np.testing.assert_array_equal(_skew3(r), skew(r))

@@ -431,3 +431,19 @@ def test_parse_livox_raw_bytes_matches_object_decoding(encoding, little):
         M.parse_livox_custom_msg(raw[:-3], encoding)
     with pytest.raises(DecodeError):
         M.parse_livox_custom_msg(raw[:10], encoding)
+
+
+def test_context_from_config_uses_imu_gravity():
+    from r2live_ti.config import from_dict
+
+    ctx = DecodeContext.from_config(from_dict({"imu": {"gravity_m_s2": 9.8}, "io": {"accel_in_g": "g"}}))
+    s = decode_message("sensor_msgs/Imu", imu_msg((0.0, 0.0, 1.0)), "/imu", ctx=ctx)
+    np.testing.assert_allclose(s.accel_m_s2, [0.0, 0.0, 9.8])
+
+
+def test_compressed_png16_and_grey_alpha_to_mono8():
+    v16 = np.array([[0, 65535], [32768, 257]], np.uint16)
+    msg = SimpleNamespace(header=hdr(), format="png", data=cv2.imencode(".png", v16)[1].tobytes())
+    f = decode_message("sensor_msgs/CompressedImage", msg, "/c", ctx=DecodeContext(IoConfig()))
+    assert f.encoding == "mono8"
+    np.testing.assert_array_equal(f.image, [[0, 255], [128, 1]])

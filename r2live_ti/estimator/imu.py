@@ -43,13 +43,36 @@ import numpy as np
 
 from ..config import ImuConfig
 from ..errors import InitializationError
-from ..geometry.so3 import exp_so3, jr, skew
 from .state import DIM, LAYOUT, FilterState, NavState
 
 log = logging.getLogger(__name__)
 
 _R, _P, _V, _BG, _BA = (LAYOUT[n] for n in ("r_GI", "p_GI", "v_G", "b_g", "b_a"))
 NOISE_DIM = 12  # [n_g, n_a, n_bg, n_ba]
+
+
+_I3 = np.eye(3)
+
+
+def _skew3(v) -> np.ndarray:
+    """[v]x for one 3-vector (fast path of geometry.skew for the per-sample loop)."""
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def _exp_jr3(r) -> tuple[np.ndarray, np.ndarray]:
+    """(Exp(r), J_r(r)) for one rotation vector; equals geometry.exp_so3 / jr (tested), without
+    their vectorisation overhead. Taylor series below 1e-4 rad."""
+    K = _skew3(r)
+    K2 = K @ K
+    t2 = float(r[0]) ** 2 + float(r[1]) ** 2 + float(r[2]) ** 2
+    if t2 < 1e-8:
+        A, B, C = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0, 1.0 / 6.0 - t2 / 120.0
+    else:
+        t = math.sqrt(t2)
+        s, c = math.sin(t), math.cos(t)
+        A, B, C = s / t, (1.0 - c) / t2, (t - s) / (t2 * t)
+    return _I3 + A * K + B * K2, _I3 - B * K + C * K2
 
 
 def gravity_vector(gravity_m_s2: float) -> np.ndarray:
@@ -64,10 +87,11 @@ def propagate_mean(nav: NavState, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray
     """eq. (5): x+ = x (+) dt f(x, u, 0) with the held input u = (gyro, accel) over dt_s seconds."""
     w = np.asarray(gyro_rad_s, np.float64) - nav.b_g
     a = np.asarray(accel_m_s2, np.float64) - nav.b_a
-    a_G = nav.R_GI @ (exp_so3(0.5 * dt_s * w) @ a) + g_G
-    R = nav.R_GI @ exp_so3(w * dt_s)
-    return NavState(R, nav.p_GI + nav.v_G * dt_s + 0.5 * a_G * dt_s * dt_s, nav.R_IC, nav.p_IC,
-                    nav.v_G + a_G * dt_s, nav.b_g, nav.b_a, nav.t_s + dt_s)
+    E, _ = _exp_jr3(0.5 * dt_s * w)
+    a_G = nav.R_GI @ (E @ a) + g_G
+    R = nav.R_GI @ (E @ E)  # Exp(w dt) = Exp(w dt/2)^2
+    return NavState._fresh(R, nav.p_GI + nav.v_G * dt_s + 0.5 * a_G * dt_s * dt_s, nav.R_IC, nav.p_IC,
+                           nav.v_G + a_G * dt_s, nav.b_g, nav.b_a, nav.t_s + dt_s)
 
 
 def error_jacobians(nav: NavState, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray,
@@ -75,23 +99,26 @@ def error_jacobians(nav: NavState, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarra
     """eq. (7), Appendix A: (F_dx (21x21), F_w (21x12)) of the discrete model at `nav`."""
     w = np.asarray(gyro_rad_s, np.float64) - nav.b_g
     a = np.asarray(accel_m_s2, np.float64) - nav.b_a
-    RE = nav.R_GI @ exp_so3(0.5 * dt_s * w)
-    Jr_dt = jr(w * dt_s) * dt_s
-    v_r = -dt_s * (nav.R_GI @ skew(nav.R_GI.T @ (RE @ a)))                  # -R [E a]x dt
-    v_g = (0.5 * dt_s * dt_s) * (RE @ skew(a) @ jr(0.5 * dt_s * w))         # C dt
+    R = nav.R_GI
+    E, Jh = _exp_jr3(0.5 * dt_s * w)
+    Ew, Jw = _exp_jr3(w * dt_s)
+    RE = R @ E
+    Jr_dt = Jw * dt_s
+    v_r = -dt_s * (RE @ _skew3(a) @ E.T)              # -R [E a]x dt = -R E [a]x E^T dt
+    v_g = (0.5 * dt_s * dt_s) * (RE @ _skew3(a) @ Jh)  # C dt
     v_a = -dt_s * RE
     F = np.eye(DIM)
-    F[_R, _R] = exp_so3(-w * dt_s)
+    F[_R, _R] = Ew.T                                   # Exp(-w dt)
     F[_R, _BG] = -Jr_dt
     F[_V, _R], F[_V, _BG], F[_V, _BA] = v_r, v_g, v_a
-    F[_P, _V] = dt_s * np.eye(3)
+    F[_P, _V] = dt_s * _I3
     F[_P, _R], F[_P, _BG], F[_P, _BA] = 0.5 * dt_s * v_r, 0.5 * dt_s * v_g, 0.5 * dt_s * v_a
     Fw = np.zeros((DIM, NOISE_DIM))
     Fw[_R, 0:3] = -Jr_dt
     Fw[_V, 0:3], Fw[_V, 3:6] = v_g, v_a
     Fw[_P, 0:3], Fw[_P, 3:6] = 0.5 * dt_s * v_g, 0.5 * dt_s * v_a
-    Fw[_BG, 6:9] = dt_s * np.eye(3)
-    Fw[_BA, 9:12] = dt_s * np.eye(3)
+    Fw[_BG, 6:9] = dt_s * _I3
+    Fw[_BA, 9:12] = dt_s * _I3
     return F, Fw
 
 
@@ -167,7 +194,7 @@ class ImuPropagator:
         nav = fs.nav
         F, Fw = error_jacobians(nav, gyro, accel, dt_s)
         w = np.asarray(gyro, np.float64) - nav.b_g
-        a_G = nav.R_GI @ (exp_so3(0.5 * dt_s * w) @ (np.asarray(accel, np.float64) - nav.b_a)) + self.g_G
+        a_G = nav.R_GI @ (_exp_jr3(0.5 * dt_s * w)[0] @ (np.asarray(accel, np.float64) - nav.b_a)) + self.g_G
         rec = ImuStep(nav.t_s, dt_s, nav.R_GI, nav.p_GI, nav.v_G, w, a_G)
         fs.set_nav(propagate_mean(nav, gyro, accel, dt_s, self.g_G))
         fs.propagate_cov(F, Fw @ noise_covariance(self.cfg, dt_s) @ Fw.T)
@@ -194,7 +221,7 @@ class ImuPropagator:
                 steps.append(self.step(fs, g0, a0, dt / n))
         else:
             steps.append(self.step(fs, 0.5 * (g0 + g1), 0.5 * (a0 + a1), dt))
-        fs.set_nav(fs.nav.with_(t_s=float(t_s)))  # remove round-off of the sub-steps
+        fs.set_nav(fs.nav.at_time(t_s))  # remove the round-off of t + dt
         self._u = (g1, a1)
         return steps
 

@@ -93,6 +93,19 @@ class NavState:
         object.__setattr__(self, "t_s", float(self.t_s))
 
     @classmethod
+    def _fresh(cls, R_GI, p_GI, R_IC, p_IC, v_G, b_g, b_a, t_s) -> "NavState":
+        """Internal fast constructor for arrays the caller just computed (float64, right shapes,
+        not shared): marks them read-only instead of copying. Hot path of IMU propagation."""
+        self = object.__new__(cls)
+        for n, a in (("R_GI", R_GI), ("p_GI", p_GI), ("R_IC", R_IC), ("p_IC", p_IC), ("v_G", v_G),
+                     ("b_g", b_g), ("b_a", b_a)):
+            if a.flags.writeable:
+                a.setflags(write=False)
+            object.__setattr__(self, n, a)
+        object.__setattr__(self, "t_s", float(t_s))
+        return self
+
+    @classmethod
     def identity(cls, t_s: float = 0.0) -> "NavState":
         z = np.zeros(3)
         return cls(np.eye(3), z, np.eye(3), z, z, z, z, t_s)
@@ -123,6 +136,10 @@ class NavState:
         out[L["b_g"]] = self.b_g - other.b_g
         out[L["b_a"]] = self.b_a - other.b_a
         return out
+
+    def at_time(self, t_s: float) -> "NavState":
+        """The same state re-stamped at t_s (no copies; arrays are read-only)."""
+        return NavState._fresh(self.R_GI, self.p_GI, self.R_IC, self.p_IC, self.v_G, self.b_g, self.b_a, t_s)
 
     def with_(self, **changes) -> "NavState":
         """A copy with some fields replaced (e.g. `with_(t_s=1.0)`)."""

@@ -47,7 +47,9 @@ def evaluate(est: Trajectory, gt: Trajectory, align: str = "se3", max_diff_s: fl
     Returns {"ate_rmse_m", "ate_mean_m", "ate_median_m", "ate_std_m", "ate_max_m",
     "ate_rot_rmse_deg", "rpe": {"segments": {...}, "deltas": [...]}, "matched", "est_poses",
     "gt_poses", "align", "alignment": {"R", "t", "scale"}, "gt_length_m", "duration_s",
-    ["nees"], "series": {...}}.
+    ["nees"], "series": {...}}. "nees" (mean NEES of rot/pos/pose) appears when the estimate
+    carries covariances; use align="none" for it when both share the world frame (simulation),
+    since an alignment fitted on the same errors makes the NEES optimistic.
     """
     e, g, (R, t, s) = _align_and_match(est, gt, align, max_diff_s, offset_s, n_align)
     a = ate(e, g)                                                    # 3. absolute errors

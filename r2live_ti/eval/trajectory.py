@@ -149,10 +149,11 @@ class Trajectory:
 _SPLIT = re.compile(r"[,\s]+")
 
 
-def _numeric_rows(path: Path, ncols: Sequence[int]) -> tuple[list[list[str]], list[str], int]:
+def _numeric_rows(path: Path, ncols: Sequence[int]) -> tuple[list[list[float]], list[str], int, list[str]]:
     """Split non-comment lines into fields; rows whose field count is not in `ncols` or that do
-    not parse as numbers are skipped and counted. Returns (rows, header_lines, skipped)."""
-    rows, header, skipped = [], [], 0
+    not parse as numbers are skipped and counted. Returns (rows as floats, header_lines, skipped,
+    first fields as text - for exact integer stamps)."""
+    rows, header, skipped, first = [], [], 0, []
     try:
         fh = open(path, "r", encoding="utf-8", errors="replace")
     except OSError as exc:
@@ -170,15 +171,16 @@ def _numeric_rows(path: Path, ncols: Sequence[int]) -> tuple[list[list[str]], li
                 skipped += 1
                 continue
             try:
-                [float(x) for x in parts]
+                vals = [float(x) for x in parts]
             except ValueError:
                 if not rows and not skipped and not header:
                     header.append(s)     # an uncommented header line
                 else:
                     skipped += 1
                 continue
-            rows.append(parts)
-    return rows, header, skipped
+            rows.append(vals)
+            first.append(parts[0])
+    return rows, header, skipped, first
 
 
 def _finish(traj: Trajectory, path: Path, fmt: str, skipped: int) -> Trajectory:
@@ -206,7 +208,7 @@ def _safe_quats(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def read_tum(path) -> Trajectory:
     """TUM file `stamp_s x y z qx qy qz qw` -> Trajectory (malformed rows skipped and counted)."""
     path = Path(path)
-    rows, _, skipped = _numeric_rows(path, (8,))
+    rows, _, skipped, _ = _numeric_rows(path, (8,))
     a = np.array(rows, dtype=np.float64).reshape(-1, 8)
     ok, q = _safe_quats(a[:, 4:8])
     skipped += int((~ok).sum())
@@ -226,7 +228,7 @@ def read_kitti(path, times_path=None) -> Trajectory:
     from `<stem>_times.txt` or `times.txt` beside the file, else the frame index (meta["stamps"] =
     "index"). Rotations are re-orthonormalised when converted to quaternions."""
     path = Path(path)
-    rows, _, skipped = _numeric_rows(path, (12,))
+    rows, _, skipped, _ = _numeric_rows(path, (12,))
     if skipped:
         raise DatasetError(f"{path}: {skipped} lines are not 12 numbers; KITTI poses must be complete "
                            "(a skipped row would shift every later stamp)")
@@ -234,7 +236,7 @@ def read_kitti(path, times_path=None) -> Trajectory:
     times = Path(times_path) if times_path is not None else _find_times_file(path)
     meta = {}
     if times is not None:
-        trows, _, tskip = _numeric_rows(times, (1,))
+        trows, _, tskip, _ = _numeric_rows(times, (1,))
         stamps = np.array(trows, dtype=np.float64).reshape(-1)
         if tskip or stamps.shape[0] != a.shape[0]:
             raise DatasetError(f"{times}: {stamps.shape[0]} stamps ({tskip} malformed) for {a.shape[0]} poses in {path}; "
@@ -258,17 +260,16 @@ def read_euroc_csv(path) -> Trajectory:
     are w x y z unless the header lists them as x y z w. Velocities and biases are ignored.
     """
     path = Path(path)
-    rows, header, skipped = _numeric_rows(path, (8, 17))
+    rows, header, skipped, t_raw = _numeric_rows(path, (8, 17))
     head = " ".join(header)
     xyzw = bool(_EUROC_XYZW.search(head))
     n = len(rows)
-    t_raw = [r[0] for r in rows]
     a = np.array([r[1:8] for r in rows], dtype=np.float64).reshape(n, 7)
     q = a[:, 3:7] if xyzw else quat_wxyz_to_xyzw(a[:, 3:7])
     ok, q = _safe_quats(q)
     skipped += int((~ok).sum())
     stamps_ns = None
-    t_float = np.array([float(x) for x in t_raw], dtype=np.float64)
+    t_float = np.array([r[0] for r in rows], dtype=np.float64)
     if n and np.nanmax(np.abs(t_float)) > 1e12:
         stamps_ns = np.array([int(x) if x.lstrip("-").isdigit() else int(round(float(x))) for x in t_raw], np.int64)
         stamps_s = stamps_ns.astype(np.float64) * 1e-9
@@ -296,6 +297,8 @@ def read_trajectory_from_source(path, topic: str | None = None, **options) -> Tr
     """
     from ..io.sources import open_source  # noqa: PLC0415 - io is optional for pure file evaluation
 
+    if topic:
+        options.setdefault("topics", {"ground_truth": topic})
     src = open_source(path, roles=("ground_truth",), **options)
     try:
         traj = trajectory_from_poses(src, topic=topic)

@@ -137,6 +137,15 @@ class DecodeContext:
 
     def __post_init__(self):
         self._accel_preset = self.accel_scale
+        sweep = getattr(self.io_config, "lidar_sweep_s", None)
+        if sweep and self.lidar_sweep_s == DEFAULT_SWEEP_S:
+            self.lidar_sweep_s = float(sweep)
+
+    @classmethod
+    def from_config(cls, cfg, report: DamageReport | None = None) -> "DecodeContext":
+        """Context from a full `config.Config` (io section, gravity from the imu section)."""
+        return cls(io_config=cfg.io, report=report if report is not None else DamageReport(),
+                   gravity_m_s2=float(cfg.imu.gravity_m_s2))
 
 
 # --------------------------------------------------------------------------------------------

@@ -123,17 +123,18 @@ def parse_fields(fields) -> tuple[PointFieldSpec, ...]:
     out = []
     for f in fields or ():
         try:
+            count = int(_attr(f, "count", 1))
             out.append(PointFieldSpec(str(_attr(f, "name")), int(_attr(f, "offset")), int(_attr(f, "datatype")),
-                                      int(_attr(f, "count", 1))))
+                                      count if count > 0 else 1))  # some publishers write count 0 for scalars
         except (TypeError, ValueError) as exc:
             raise DecodeError(f"PointCloud2 field entry {f!r} is malformed ({exc})") from exc
     return tuple(out)
 
 
-def _pick(by_name: dict, names, allow_multi: bool = False) -> PointFieldSpec | None:
+def _pick(by_name: dict, names) -> PointFieldSpec | None:
     for n in names:
         spec = by_name.get(n)
-        if spec is not None and spec.datatype in POINTFIELD_DTYPES and (spec.count == 1 or allow_multi):
+        if spec is not None and spec.datatype in POINTFIELD_DTYPES and spec.count == 1:
             return spec
     return None
 

@@ -12,7 +12,8 @@ the voxel). Pure NumPy, vectorised per batch:
    pending cells into its sorted main arrays once they reach half its size (amortised O(1) copies);
 3. when more than `dense_max_tiles_in_memory` tiles or `dense_max_voxels_in_memory` voxels are in
    memory, the least recently touched tiles (ties: farthest from the sensor) are written to the tile
-   folder as uncompressed `.npz` segments (`tile_<tx>_<ty>_<tz>.<seq>.npz`, atomic) and dropped.
+   folder as raw `.npy` segments (one structured record per voxel, `SEGMENT_DTYPE`; named
+   `tile_<tx>_<ty>_<tz>.<seq>.npy`, written atomically) and dropped.
    A tile seen again later simply starts a new segment; segments of one tile are merged (count-
    weighted means) when the map is read back, so memory stays bounded on arbitrarily long runs.
 
@@ -46,9 +47,9 @@ log = logging.getLogger(__name__)
 TILE_FORMAT = "r2live_ti.dense_tiles"
 TILE_FORMAT_VERSION = 1
 META_NAME = "meta.json"
-_SEG_RE = re.compile(r"^tile_(-?\d+)_(-?\d+)_(-?\d+)\.(\d+)\.npz$")
+_SEG_RE = re.compile(r"^tile_(-?\d+)_(-?\d+)_(-?\d+)\.(\d+)\.npy$")
 _COMPACT_MIN = 1 << 16  # pending cells a tile accepts before merging, at least
-_SAMPLE = 4096  # xyz samples stored per segment (height-colour range without a second full pass)
+_SAMPLE = 4096  # voxels sampled per tile for the height-colour range (read through a memory map)
 _TILE_BIAS = 1 << 20  # tile coordinates are packed as 21-bit unsigned fields
 
 # Turbo-like ramp, 17 anchors (values of the Turbo colour map, Apache-2.0, Google 2019), RGB.
@@ -100,6 +101,13 @@ class Cells:
 
     def nbytes(self) -> int:
         return sum(getattr(self, f).nbytes for f in self.FIELDS)
+
+
+def segment_dtype(key_dtype) -> np.dtype:
+    """One voxel record of a tile segment on disk (little endian, 44 or 48 bytes)."""
+    k = "<i4" if np.dtype(key_dtype) == np.int32 else "<i8"
+    return np.dtype([("key", k), ("xyz", "<f4", (3,)), ("n", "<u4"), ("rgb", "<f4", (3,)), ("nrgb", "<u4"),
+                     ("inten", "<f4"), ("ni", "<u4")])
 
 
 def _weighted_mean(inv: np.ndarray, values: np.ndarray, w: np.ndarray, wsum: np.ndarray, m: int) -> np.ndarray:
@@ -157,7 +165,8 @@ class _Tile:
 @dataclass(frozen=True)
 class DenseChunk:
     """Representative points of one tile: xyz f32 (N,3) m, rgb uint8 (N,3) (zeros where not
-    `has_rgb`), has_rgb bool (N,), intensity f32 (N,), count uint32 (N,) points merged per voxel."""
+    `has_rgb`), has_rgb bool (N,), intensity f32 (N,) (0 where no point had one), count uint32
+    (N,) points merged per voxel."""
 
     xyz: np.ndarray
     rgb: np.ndarray
@@ -258,7 +267,7 @@ class DenseMap:
     def _init_folder(self) -> None:
         self.tile_dir.mkdir(parents=True, exist_ok=True)
         for f in self.tile_dir.iterdir():
-            if _SEG_RE.match(f.name) or f.name == META_NAME or f.name.endswith(".npz.tmp"):
+            if _SEG_RE.match(f.name) or f.name == META_NAME or f.name.endswith(".npy.tmp"):
                 f.unlink()
         meta = {"format": TILE_FORMAT, "version": TILE_FORMAT_VERSION, "voxel_m": self.voxel_m,
                 "tile_m": self.tile_m, "tile_vox": self.tile_vox,
@@ -390,17 +399,22 @@ class DenseMap:
         for j in range(utk.shape[0]):
             yield _unpack_tile(int(utk[j])), cells.take(order[bounds[j]:bounds[j + 1]])
 
-    def _tile_dist(self, tile: _Tile, sensor_p_G) -> float:
-        if sensor_p_G is None:
-            return 0.0
-        centre = (np.asarray(tile.coords, np.float64) + 0.5) * self.tile_m
-        return float(np.linalg.norm(centre - np.asarray(sensor_p_G, np.float64).reshape(3)))
-
     def _enforce_budget(self, sensor_p_G) -> None:
         """Step 3: flush least recently touched tiles (ties: farthest from the sensor) over budget."""
-        while self._tiles and (len(self._tiles) > self.max_tiles or self.voxels_in_memory > self.max_voxels):
-            victim = min(self._tiles.values(), key=lambda t: (t.last_touch, -self._tile_dist(t, sensor_p_G)))
-            self._flush_tile(victim)
+        n_tiles, n_vox = len(self._tiles), self.voxels_in_memory
+        if n_tiles <= self.max_tiles and n_vox <= self.max_voxels:
+            return
+        tiles = list(self._tiles.values())
+        touch = np.array([t.last_touch for t in tiles])
+        dist = np.zeros(len(tiles))
+        if sensor_p_G is not None:
+            centres = (np.array([t.coords for t in tiles], np.float64) + 0.5) * self.tile_m
+            dist = np.linalg.norm(centres - np.asarray(sensor_p_G, np.float64).reshape(1, 3), axis=1)
+        for i in np.lexsort((-dist, touch)):  # oldest touch first, then farthest
+            if n_tiles <= self.max_tiles and n_vox <= self.max_voxels:
+                break
+            n_tiles, n_vox = n_tiles - 1, n_vox - tiles[i].size
+            self._flush_tile(tiles[i])
 
     def _flush_tile(self, tile: _Tile) -> None:
         cells = tile.compact()
@@ -422,37 +436,46 @@ class DenseMap:
 
     def _write_segment(self, coords: tuple[int, int, int], cells: Cells) -> Path:
         self._seq += 1
-        path = self.tile_dir / f"tile_{coords[0]}_{coords[1]}_{coords[2]}.{self._seq:06d}.npz"
-        n = len(cells)
-        idx = np.linspace(0, n - 1, min(n, _SAMPLE)).astype(np.int64)
+        path = self.tile_dir / f"tile_{coords[0]}_{coords[1]}_{coords[2]}.{self._seq:06d}.npy"
+        rec = np.empty(len(cells), segment_dtype(self._key_dtype))
+        for name, field in (("key", "keys"), ("xyz", "xyz"), ("n", "n"), ("rgb", "rgb"), ("nrgb", "nrgb"),
+                            ("inten", "inten"), ("ni", "ni")):
+            rec[name] = getattr(cells, field)
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "wb") as f:
-            np.savez(f, **{k: getattr(cells, k) for k in Cells.FIELDS}, sample_xyz=cells.xyz[idx],
-                     sample_weight=np.float64(n / idx.shape[0]))
+            np.save(f, rec, allow_pickle=False)
         os.replace(tmp, path)
         self._segments.setdefault(coords, []).append(path)
         self.stats["segments_written"] += 1
         self.stats["bytes_written"] += path.stat().st_size
         return path
 
-    def _load_segment(self, path: Path) -> Cells | None:
-        """Read one segment; a damaged one is skipped, counted and logged (never fatal)."""
+    def _open_segment(self, path: Path, mmap: bool = False) -> np.ndarray | None:
+        """The record array of one segment; a damaged one is skipped, counted and logged (never fatal)."""
         try:
-            with np.load(path, allow_pickle=False) as z:
-                c = Cells(*(z[k] for k in Cells.FIELDS))
-            n = len(c)
-            shapes_ok = (c.xyz.shape == (n, 3) and c.rgb.shape == (n, 3) and
-                         all(getattr(c, k).shape == (n,) for k in ("keys", "n", "nrgb", "inten", "ni")))
-            if not shapes_ok or c.keys.dtype.kind != "i" or (n and (c.keys.min() < 0 or c.keys.max() >= self.tile_vox ** 3)):
-                raise ValueError("inconsistent arrays")
-            return Cells(c.keys, c.xyz.astype(np.float32), c.n.astype(np.uint32), c.rgb.astype(np.float32),
-                         c.nrgb.astype(np.uint32), c.inten.astype(np.float32), c.ni.astype(np.uint32))
-        except (OSError, ValueError, KeyError, EOFError) as exc:
+            rec = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+            if rec.ndim != 1 or rec.dtype.names is None or set(rec.dtype.names) != set(segment_dtype(np.int64).names):
+                raise ValueError(f"unexpected record layout {rec.dtype}")
+            return rec
+        except (OSError, ValueError, EOFError) as exc:
             self.stats["damaged_segments"] += 1
             log.warning("dense map: skipping damaged tile segment %s (%s)", path, exc)
             return None
 
-    def _tile_cells(self, coords: tuple[int, int, int], consolidate: bool = False) -> Cells | None:
+    def _load_segment(self, path: Path) -> Cells | None:
+        rec = self._open_segment(path)
+        if rec is None:
+            return None
+        keys = rec["key"].astype(np.int64)
+        if len(rec) and (keys.min() < 0 or keys.max() >= self.tile_vox ** 3):
+            self.stats["damaged_segments"] += 1
+            log.warning("dense map: skipping tile segment %s with voxel keys outside the tile", path)
+            return None
+        return Cells(keys.astype(self._key_dtype), rec["xyz"].astype(np.float32), rec["n"].astype(np.uint32),
+                     rec["rgb"].astype(np.float32), rec["nrgb"].astype(np.uint32), rec["inten"].astype(np.float32),
+                     rec["ni"].astype(np.uint32))
+
+    def _tile_cells(self, coords: tuple[int, int, int]) -> Cells | None:
         """All cells of one tile (segments on disk + memory), merged."""
         paths = list(self._segments.get(coords, []))
         parts = [c for c in (self._load_segment(p) for p in paths) if c is not None]
@@ -461,14 +484,7 @@ class DenseMap:
             parts.append(tile.main)
         if not parts:
             return None
-        cells = reduce_cells(Cells.concat(parts)) if len(parts) > 1 else parts[0]
-        if consolidate and tile is None and len(paths) > 1 and not self.read_only:
-            self._segments[coords] = []
-            self._write_segment(coords, cells)  # write the merged segment first, then drop the old ones
-            for p in paths:
-                p.unlink(missing_ok=True)
-            self.stats["segments_consolidated"] += len(paths)
-        return cells
+        return reduce_cells(Cells.concat(parts)) if len(parts) > 1 else parts[0]
 
     # ------------------------------------------------------------------------------------------
     # reading and export
@@ -505,7 +521,7 @@ class DenseMap:
         lo = np.asarray(coords, np.float64) * self.tile_m
         return bool(np.all(lo <= box[3:]) and np.all(lo + self.tile_m >= box[:3]))
 
-    def iter_points(self, voxel_m: float | None = None, crop=None, *, _consolidate: bool = False) -> Iterator[DenseChunk]:
+    def iter_points(self, voxel_m: float | None = None, crop=None) -> Iterator[DenseChunk]:
         """Stream the map tile by tile (sorted tile order; one tile in memory at a time).
 
         voxel_m: optional coarser voxel (snapped to divide the tile edge); crop: optional
@@ -515,7 +531,7 @@ class DenseMap:
         for coords in sorted(set(self._tiles) | set(self._segments)):
             if box is not None and not self._tile_intersects(coords, box):
                 continue
-            cells = self._tile_cells(coords, consolidate=_consolidate)
+            cells = self._tile_cells(coords)
             if cells is None or not len(cells):
                 continue
             if box is not None:
@@ -529,24 +545,21 @@ class DenseMap:
                 yield DenseChunk(cells.xyz, rgb, has, cells.inten, cells.n, coords)
 
     def height_range(self, crop=None) -> tuple[float, float]:
-        """1st and 99th percentile of the map's heights (z, m) from per-tile samples."""
+        """1st and 99th percentile of the map's heights (z, m), from up to 4096 voxels per segment
+        (read through a memory map, weighted by the segment's size)."""
         box = _check_crop(crop)
         vals, wts = [], []
         for coords in sorted(set(self._tiles) | set(self._segments)):
-            for path in self._segments.get(coords, []):
-                try:
-                    with np.load(path, allow_pickle=False) as z:
-                        s, w = z["sample_xyz"], float(z["sample_weight"])
-                except (OSError, ValueError, KeyError, EOFError):
-                    continue
-                vals.append(s)
-                wts.append(np.full(len(s), w))
+            sources = [self._open_segment(p, mmap=True) for p in self._segments.get(coords, [])]
+            sources = [r["xyz"] for r in sources if r is not None]
             tile = self._tiles.get(coords)
             if tile is not None and tile.compact() is not None:
-                c = tile.main
-                idx = np.linspace(0, len(c) - 1, min(len(c), _SAMPLE)).astype(np.int64)
-                vals.append(c.xyz[idx])
-                wts.append(np.full(len(idx), len(c) / len(idx)))
+                sources.append(tile.main.xyz)
+            for xyz in sources:
+                if len(xyz):
+                    idx = np.linspace(0, len(xyz) - 1, min(len(xyz), _SAMPLE)).astype(np.int64)
+                    vals.append(np.asarray(xyz[idx], np.float64))
+                    wts.append(np.full(len(idx), len(xyz) / len(idx)))
         if not vals:
             return 0.0, 1.0
         xyz, w = np.concatenate(vals), np.concatenate(wts)
@@ -555,11 +568,11 @@ class DenseMap:
             xyz, w = xyz[m], w[m]
         if not len(xyz):
             return 0.0, 1.0
-        lo, hi = _weighted_percentiles(xyz[:, 2].astype(np.float64), w, (0.01, 0.99))
+        lo, hi = _weighted_percentiles(xyz[:, 2], w, (0.01, 0.99))
         return (lo, hi) if hi > lo else (lo - 0.5, lo + 0.5)
 
     def export(self, path: str | Path, fmt: str = "ply", voxel_m: float | None = None, crop=None,
-               height_range: tuple[float, float] | None = None, *, _consolidate: bool = False) -> dict:
+               height_range: tuple[float, float] | None = None) -> dict:
         """Write the map to a binary PLY or PCD (streamed, atomic). Returns a summary dict."""
         from ..io.export.pcd import PcdWriter  # noqa: PLC0415 - map -> io.export only for the writers
         from ..io.export.ply import PlyWriter  # noqa: PLC0415
@@ -572,7 +585,7 @@ class DenseMap:
         writer = PlyWriter(path, comments=("r2live_ti dense map", f"voxel_m {self.effective_voxel_m(voxel_m):.6g}")) \
             if fmt == "ply" else PcdWriter(path)
         with writer:
-            for ch in self.iter_points(voxel_m, crop, _consolidate=_consolidate):
+            for ch in self.iter_points(voxel_m, crop):
                 rgb = ch.rgb
                 miss = ~ch.has_rgb
                 if miss.any():
@@ -588,14 +601,35 @@ class DenseMap:
                 "bounds_m": [lo.tolist(), hi.tolist()] if n else None,
                 "damaged_segments": self.stats["damaged_segments"]}
 
-    def finalize(self, out_ply_path: str | Path, voxel_m: float | None = None, crop=None) -> dict:
-        """Flush every tile to the tile folder, merge all tiles into one binary PLY (atomic).
+    def consolidate(self) -> int:
+        """Merge every tile that has several segments on disk into one segment; returns how many
+        tiles were rewritten. The merged segment is written before the old ones are removed (a
+        crash in between leaves duplicates whose means are unchanged)."""
+        if self.read_only:
+            return 0
+        done = 0
+        for coords in sorted(self._segments):
+            paths = list(self._segments[coords])
+            if len(paths) < 2 or coords in self._tiles:
+                continue
+            parts = [c for c in (self._load_segment(p) for p in paths) if c is not None]
+            self._segments[coords] = []
+            if parts:
+                self._write_segment(coords, reduce_cells(Cells.concat(parts)))
+            for p in paths:
+                p.unlink(missing_ok=True)
+            self.stats["segments_consolidated"] += len(paths)
+            done += 1
+        return done
 
-        Tiles that were flushed several times are consolidated into one segment on the way, so a
-        later re-export reads each tile once. The map stays usable (more points may be added).
-        """
+    def finalize(self, out_ply_path: str | Path, voxel_m: float | None = None, crop=None) -> dict:
+        """Flush every tile to the tile folder, consolidate each tile to one segment, and merge all
+        tiles into one binary PLY (atomic). The tile folder then holds the whole map (for re-export),
+        and the output no longer depends on how tiles were flushed during the run. The map stays
+        usable (more points may be added)."""
         self.flush()
-        out = self.export(out_ply_path, "ply", voxel_m, crop, _consolidate=True)
+        self.consolidate()
+        out = self.export(out_ply_path, "ply", voxel_m, crop)
         out["stats"] = dict(self.stats)
         return out
 

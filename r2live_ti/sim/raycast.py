@@ -75,6 +75,7 @@ class Grid:
     dims: tuple
     cell_start: np.ndarray  # (C + 1,) i32
     items: np.ndarray  # (E,) i32
+    skip: np.ndarray  # (C,) i32 Chebyshev distance (cells) to the nearest non-empty cell
 
     @property
     def num_cells(self) -> int:
@@ -116,7 +117,19 @@ def build_grid(world: World, cell_m=1.0, max_cells: int = 4_000_000) -> Grid:
     counts = np.bincount(cells, minlength=int(np.prod(dims)))
     cell_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
     items = quads.astype(np.int32) if quads.size else np.zeros(1, np.int32)
-    return Grid(lo=lo.astype(np.float64), cell_m=h, dims=dims, cell_start=cell_start, items=items)
+    skip = _empty_distance(counts.reshape(dims) > 0)
+    return Grid(lo=lo.astype(np.float64), cell_m=h, dims=dims, cell_start=cell_start, items=items,
+                skip=skip.reshape(-1))
+
+
+def _empty_distance(occupied: np.ndarray, cap: int = 1000) -> np.ndarray:
+    """Chebyshev distance (cells) from every cell to the nearest occupied cell, capped."""
+    from scipy import ndimage  # noqa: PLC0415
+
+    if not occupied.any():
+        return np.full(occupied.shape, cap, np.int32)
+    dist = ndimage.distance_transform_cdt(~occupied, metric="chessboard")
+    return np.minimum(dist, cap).astype(np.int32)
 
 
 def _packed_world(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -153,7 +166,7 @@ class RayCaster:
         gridf = np.array([*self.grid.lo, *self.grid.cell_m], np.float64)
         gridi = np.array(self.grid.dims, np.int32)
         self._data = tuple(self._to_device(a) for a in (geo, texf, texi, self.grid.cell_start,
-                                                        self.grid.items, gridf, gridi))
+                                                        self.grid.items, self.grid.skip, gridf, gridi))
         self._tables: dict = {}
         log.debug("ray caster: %d quads, grid %s x %s m, %d entries", world.num_surfaces,
                   self.grid.dims, self.grid.cell_m, self.grid.items.shape[0])

@@ -207,7 +207,7 @@ def _calibration(ctx: _Ctx) -> dict:
 def _simulation_info(ctx: _Ctx, imu: ImuSimulator, counts: dict, stats: dict) -> dict:
     m = dataclasses.asdict(ctx.motion)
     return {"generator": "r2live_ti.sim", "scenario": ctx.scenario.name, "world": ctx.scenario.world,
-            "seed": ctx.seed, "duration_s": ctx.duration_ns * 1e-9, "lidar_model": ctx.rig.lidar_model,
+            "seed": ctx.seed, "duration_s": ctx.duration_ns / 1e9, "lidar_model": ctx.rig.lidar_model,
             "camera": ctx.camera, "compressed_images": ctx.compressed,
             "start_moving": bool(ctx.motion.start_moving), "motion": m,
             "stamp_epoch_ns": STAMP_EPOCH_NS,
@@ -265,7 +265,7 @@ class _Generator:
         if idx.size == 0:
             return
         t_ns = idx * self.imu_period_ns
-        t_s = t_ns * 1e-9
+        t_s = t_ns / 1e9  # correctly rounded: 700_000_000 / 1e9 == 0.7 (fault windows)
         batch = self.imu.generate(t_s)
         st = self.ctx.traj.evaluate(t_s)
         q = rot_to_quat_xyzw(st.R_GI)
@@ -313,7 +313,7 @@ class _Generator:
             t0_ns = self.lidar_phase_ns + int(j) * self.lidar_period_ns
             if t0_ns + self.lidar_period_ns > self.ctx.duration_ns:
                 continue  # the sweep would end after the recording
-            t_start, t_end = t0_ns * 1e-9, (t0_ns + self.lidar_period_ns) * 1e-9
+            t_start, t_end = t0_ns / 1e9, (t0_ns + self.lidar_period_ns) / 1e9
             jit = int(self._jitter_ns("lidar", 1)[0])
             if self.ctx.faults.lidar_blocked(t_start, t_end):
                 continue
@@ -332,7 +332,7 @@ class _Generator:
             t_ns = self.cam_phase_ns + int(j) * self.cam_period_ns
             if t_ns >= ctx.duration_ns:
                 continue
-            t_s = t_ns * 1e-9
+            t_s = t_ns / 1e9
             jit = int(self._jitter_ns("camera", 1)[0])
             rng = _rng(ctx.seed, "camera", j)
             tic = time.perf_counter()
@@ -394,7 +394,7 @@ def simulate(scenario: "str | Scenario", out_path, *, seed: int = 0, duration_s:
         stats = {"path_length_m": round(gen.path_m, 6), "peak_rate_deg_s": round(math.degrees(gen.peak_rate), 6)}
         writer.add_json_metadata("simulation", _simulation_info(ctx, gen.imu, out.counts, stats))
     wall = time.perf_counter() - wall0
-    dur = ctx.duration_ns * 1e-9
+    dur = ctx.duration_ns / 1e9
     counts = dict(sorted(out.counts.items()))
     summary = {"path": str(out_path), "scenario": ctx.scenario.name, "seed": ctx.seed, "lidar": ctx.rig.lidar_model,
                "duration_s": dur, "path_length_m": gen.path_m, "peak_rate_deg_s": math.degrees(gen.peak_rate),

@@ -679,16 +679,17 @@ def _metadata_from_index(path: Path, indexes: list[MetadataIndex]) -> dict[str, 
 # ------------------------------------------------------------------------------------------
 
 def probe(path: Path) -> bool:
-    """An existing file that starts with the MCAP magic (any suffix), or a `.mcap` file."""
+    """A file that starts with the MCAP magic (any suffix), or any `.mcap` file that is not a
+    misnamed ROS1 bag (so a damaged header gets a precise error from the opener)."""
     p = Path(path)
     if not p.is_file():
         return False
     try:
         with open(p, "rb") as f:
-            head = f.read(8)
+            head = f.read(13)
     except OSError:
         return False
-    return head == MAGIC or (p.suffix.lower() == ".mcap" and len(head) < 8)
+    return head[:8] == MAGIC or (p.suffix.lower() == ".mcap" and not head.startswith(b"#ROSBAG"))
 
 
 def open_mcap(path: str | Path, **options) -> McapSource:

@@ -598,6 +598,13 @@ class Ros1BagSource(ContainerSource):
         sc = Ros1Scanner(self.path, self.report, max_record_bytes=self._max_record(), skip_chunk=skip)
         types = _Ros1Types()
         usable: dict[int, bool] = {}
+        if self._index is not None:  # connections known from the index (their chunk may be skipped)
+            for c in self._index[0]:
+                conn = Ros1Connection(c.id, c.topic, normalize_type(c.msgtype), c.msgdef.data, c.digest)
+                sc.connections[c.id] = conn
+                if conn.topic in topics:
+                    err = types.add(conn)
+                    usable[c.id] = err is None
         for rec in sc.records():
             if isinstance(rec, Ros1Connection):
                 if rec.topic in topics:
