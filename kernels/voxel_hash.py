@@ -260,18 +260,19 @@ def reset_pool(pcount: nd_i32_1, palive: nd_i32_1, pmark: nd_i32_1, pfree: nd_i3
 
 @ti.func
 def box_gap2(qx: ti.f64, qy: ti.f64, qz: ti.f64, kx: ti.i32, ky: ti.i32, kz: ti.i32,
-             voxel_size_m: ti.f64, off: ti.template()) -> ti.f64:
-    """Squared distance from q (in voxel k) to the neighbour voxel k + off (static offset)."""
+             voxel_size_m: ti.f64, ox: ti.i32, oy: ti.i32, oz: ti.i32) -> ti.f64:
+    """Squared distance from q (in voxel k) to the neighbour voxel k + o (o in {-1, 0, 1}^3)."""
     g2 = ti.f64(0.0)
     q = ti.Vector([qx, qy, qz])
     k = ti.Vector([kx, ky, kz])
+    o = ti.Vector([ox, oy, oz])
     for a in ti.static(range(3)):
-        if ti.static(off[a] == -1):
+        g = ti.f64(0.0)
+        if o[a] == -1:
             g = q[a] - ti.f64(k[a]) * voxel_size_m
-            g2 += g * g
-        elif ti.static(off[a] == 1):
+        elif o[a] == 1:
             g = ti.f64(k[a] + 1) * voxel_size_m - q[a]
-            g2 += g * g
+        g2 += g * g
     return g2
 
 
@@ -292,12 +293,12 @@ def knn_topk(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), tma
     kx = ti.cast(ti.floor(qx / voxel_size_m), ti.i32)
     ky = ti.cast(ti.floor(qy / voxel_size_m), ti.i32)
     kz = ti.cast(ti.floor(qz / voxel_size_m), ti.i32)
-    offsets = ti.static(OFFSETS_7 if NB == 7 else OFFSETS_27)
-    for o in ti.static(range(NB)):
-        off = ti.static(offsets[o])
+    offsets = ti.Matrix(OFFSETS_7 if ti.static(NB == 7) else OFFSETS_27, ti.i32)
+    for o in range(NB):  # a dynamic loop: unrolling 27 voxels made compiles take minutes
+        ox, oy, oz = offsets[o, 0], offsets[o, 1], offsets[o, 2]
         lim = ti.min(bd[K - 1], max_d2)
-        if box_gap2(qx, qy, qz, kx, ky, kz, voxel_size_m, off) <= lim:
-            pi = find_voxel(tab, tmask, kx + off[0], ky + off[1], kz + off[2])
+        if box_gap2(qx, qy, qz, kx, ky, kz, voxel_size_m, ox, oy, oz) <= lim:
+            pi = find_voxel(tab, tmask, kx + ox, ky + oy, kz + oz)
             if pi >= 0:
                 for j in range(pcount[pi]):
                     dx = ti.f64(ppts[pi, j, 0]) - qx

@@ -14,7 +14,8 @@ from r2live_ti.errors import ConfigError, DatasetError
 from r2live_ti.io.export.pcd import read_pcd
 from r2live_ti.io.export.ply import read_ply
 from r2live_ti.io.export.results import export_results
-from r2live_ti.map.dense_map import DenseMap, height_colours
+from r2live_ti.map import dense_map
+from r2live_ti.map.dense_map import Cells, DenseMap, height_colours, merge_sorted, reduce_cells
 
 VOXEL, TILE = 0.1, 1.0
 
@@ -92,6 +93,42 @@ def test_voxel_means_match_reference(tmp_path, budget):
     assert 0 < has_i.sum() < len(has_i)
     np.testing.assert_allclose(inten[has_i], r_int[idx][has_i], rtol=1e-5)
     assert np.all(inten[~has_i] == 0)  # voxels whose points had no intensity export 0
+
+
+def _random_cells(rng, n, key_range):
+    keys = rng.integers(0, key_range, n)
+    nrgb = rng.integers(0, 3, n).astype(np.uint32)
+    return Cells(keys, rng.normal(size=(n, 3)).astype(np.float32), rng.integers(1, 5, n).astype(np.uint32),
+                 (rng.random((n, 3)) * 255).astype(np.float32) * (nrgb[:, None] > 0), nrgb,
+                 rng.random(n).astype(np.float32), rng.integers(0, 2, n).astype(np.uint32))
+
+
+def test_merge_sorted_equals_reduce_of_the_union():
+    rng = np.random.default_rng(11)
+    a, b = reduce_cells(_random_cells(rng, 3000, 5000)), reduce_cells(_random_cells(rng, 1000, 8000))
+    want = reduce_cells(Cells.concat([a.copy(), b.copy()]))
+    got = merge_sorted(a, b)
+    np.testing.assert_array_equal(got.keys, want.keys)
+    assert np.all(np.diff(got.keys) > 0)
+    for f in ("n", "nrgb", "ni"):
+        np.testing.assert_array_equal(getattr(got, f), getattr(want, f))
+    for f in ("xyz", "rgb", "inten"):
+        np.testing.assert_allclose(getattr(got, f), getattr(want, f), rtol=1e-5, atol=1e-5)
+
+
+def test_frequent_in_memory_compaction_matches_reference(tmp_path, monkeypatch):
+    monkeypatch.setattr(dense_map, "_COMPACT_MIN", 16)  # merge pending cells into the tiles on every batch
+    calls = []
+    monkeypatch.setattr(dense_map, "merge_sorted", lambda a, b: calls.append(1) or merge_sorted(a, b))
+    batches = _batches(seed=8, n_batches=8, n=800, span=1.0)
+    dm = DenseMap(None, tmp_path / "t", voxel_m=VOXEL, tile_m=TILE)
+    _feed(dm, batches)
+    assert dm.stats["segments_written"] == 0 and len(calls) >= 10
+    xyz, n, rgb, has, inten = _collect(dm)
+    r_xyz, r_n, r_rgb, _ = _reference(batches)
+    idx = _match(xyz, r_xyz)
+    np.testing.assert_array_equal(n, r_n[idx])
+    np.testing.assert_array_equal(rgb[has], np.rint(r_rgb[idx][has]).astype(np.uint8))
 
 
 def test_memory_stays_bounded_on_a_long_stream(tmp_path):
@@ -207,7 +244,7 @@ def test_deterministic_output(tmp_path):
 
 
 def test_finalize_consolidates_and_reopens(tmp_path):
-    batches = _batches(seed=5)
+    batches = _batches(seed=5, n_batches=3)
     dm = DenseMap(None, tmp_path / "t", voxel_m=VOXEL, tile_m=TILE, max_tiles=2, max_voxels=1000)
     _feed(dm, batches)
     before = _collect(dm)

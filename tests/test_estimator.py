@@ -60,7 +60,7 @@ def ray_box(o, d):
 def make_scan(t0, rng, n=3000, T=0.1, noise_m=0.01):
     t_off = np.sort(rng.uniform(0.0, T, n))
     az = 2 * np.pi * 10.0 * t_off * 1.0 + rng.uniform(0, 0.01, n)  # one turn per sweep
-    el = np.deg2rad(rng.choice(np.linspace(-25, 25, 16), n))
+    el = np.deg2rad(rng.uniform(-25.0, 25.0, n))  # non-repetitive (Avia-like) elevations
     d_L = np.c_[np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
     R, p = pose(t0 + t_off)                       # each point from the pose at its own time
     o_G = p + R @ P_IL
@@ -92,7 +92,7 @@ def records(duration_s, seed=0, imu_rate=200.0, lidar_rate=10.0, lidar_gap=None,
     return [r[2] for r in out]
 
 
-def run(recs, cfg, backend="numpy"):
+def run(recs, cfg, backend="taichi"):
     vmap = VoxelMap(cfg.map, cfg.lidar, backend=backend)
     T_IL = np.eye(4)
     T_IL[:3, :3], T_IL[:3, 3] = R_IL, P_IL
@@ -120,8 +120,13 @@ def errors_after_alignment(frames):
     return err, np.array(rot_err)
 
 
+@pytest.fixture(autouse=True)
+def _taichi(ti_cpu):
+    return ti_cpu
+
+
 @pytest.fixture(scope="module")
-def nominal():
+def nominal(ti_cpu):
     recs = records(8.0, seed=1)
     return run(recs, small_cfg())
 
@@ -150,9 +155,9 @@ def test_accuracy_on_the_box_room(nominal):
     est, events = nominal
     frames = [e for e in events if isinstance(e, FrameProcessed)]
     err, rot_err = errors_after_alignment(frames)
-    # a 1 cm-noise LiDAR in a small closed room: centimetre-level trajectory
-    assert np.sqrt(np.mean(err ** 2)) < 0.05
-    assert rot_err.max() < np.deg2rad(1.0)
+    # a 1 cm-noise LiDAR in a small closed room: millimetre-to-centimetre-level trajectory
+    assert np.sqrt(np.mean(err ** 2)) < 0.02
+    assert rot_err.max() < np.deg2rad(0.3)
     # the filter learns the accelerometer bias of the simulation roughly
     assert np.all(np.isfinite(est.state.b_a))
     h = [f.health for f in frames[1:]]
@@ -190,7 +195,7 @@ def test_out_of_order_imu_is_skipped_and_counted():
     recs = records(3.0, seed=4, lidar=False)
     imu = [r for r in recs if isinstance(r, ImuSample)]
     cfg = small_cfg()
-    est = Estimator(cfg, {}, VoxelMap(cfg.map, cfg.lidar, backend="numpy"))
+    est = Estimator(cfg, {}, VoxelMap(cfg.map, cfg.lidar, backend="taichi"))
     for r in imu[:400]:
         est.feed_imu(r)
     t = est.state.t_s

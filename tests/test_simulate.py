@@ -18,6 +18,10 @@ from r2live_ti.sim import SCENARIOS, SensorRig, simulate
 sim_mod = importlib.import_module("r2live_ti.sim.simulate")
 EPOCH = sim_mod.STAMP_EPOCH_NS
 RIG = SensorRig()
+# a 160 x 128 camera (same field of view) keeps the rendering cost of these tests small
+SMALL_CAM = {"model": "pinhole", "distortion_model": "radtan", "width": 160, "height": 128,
+             "intrinsics": [107.5, 107.5, 79.5, 63.5], "distortion": [-0.12, 0.02, 1e-4, -2e-4]}
+SMALL_RIG = SensorRig(camera_calibration=SMALL_CAM)
 FAULTS = "imu_gap:0.50-0.70,lidar_block:1.0-1.6,camera_block:2.0-2.4,time_offset:0.013"
 
 
@@ -43,7 +47,7 @@ def stamp(dec) -> int:
 @pytest.fixture(scope="module")
 def faulty(ti_cpu, tmp_path_factory):
     path = tmp_path_factory.mktemp("sim") / "demo_faults.mcap"
-    summary = simulate("demo", path, seed=0, duration_s=3.0, faults=FAULTS)
+    summary = simulate("demo", path, seed=0, duration_s=3.0, faults=FAULTS, rig=SMALL_RIG)
     return path, summary, read(path)
 
 
@@ -76,8 +80,8 @@ def test_calibration_round_trips_through_metadata(faulty):
     # camera looks forward: z_C along x_I (to within the small mounting rotation)
     assert np.array(cal["T_IC"])[0, 2] > 0.99
     assert cal["camera_time_offset_s"] == 0.013
-    assert cal["camera"]["width"] == 640 and cal["camera"]["height"] == 512
-    assert cal["camera"]["distortion_model"] == "radtan" and len(cal["camera"]["intrinsics"]) == 4
+    for k, v in SMALL_CAM.items():
+        assert cal["camera"][k] == v
     assert cal["imu"]["gyro_noise_density"] == pytest.approx(math.radians(0.014))
     assert cal["imu"]["rate_hz"] == 200.0 and cal["gravity_m_s2"] == 9.81
     assert cal["topics"] == {"imu": "/imu", "lidar": "/lidar", "camera": "/camera/image",
@@ -137,7 +141,7 @@ def test_ground_truth_matches_the_trajectory_and_imu_reads_gravity_at_rest(fault
 
 
 def test_same_seed_gives_identical_bytes_and_another_seed_does_not(ti_cpu, tmp_path):
-    kw = dict(duration_s=0.6, faults="jitter:0.001")
+    kw = dict(duration_s=0.6, faults="jitter:0.001", rig=SMALL_RIG)
     digests = []
     for i, seed in enumerate((3, 3, 4)):
         p = tmp_path / f"run{i}.mcap"
@@ -174,7 +178,9 @@ def test_compressed_images_and_start_moving(ti_cpu, tmp_path):
     assert meta["calibration"]["topics"]["camera"] == "/camera/image/compressed"
     img = cv2.imdecode(np.frombuffer(bytes(msgs["/camera/image/compressed"][0][1].data), np.uint8),
                        cv2.IMREAD_UNCHANGED)
-    assert img.shape == (512, 640, 3) and img.std() > 5.0
+    assert img.shape == (512, 640, 3) and img.std() > 5.0  # the default camera
+    cam = meta["calibration"]["camera"]
+    assert (cam["width"], cam["height"]) == (640, 512) and cam["distortion_model"] == "radtan"
     v = msgs["/ground_truth"][0][1].twist.twist.linear
     assert math.hypot(v.x, v.y) > 0.9  # already walking at t = 0
 
@@ -216,3 +222,29 @@ def test_fault_spec_parsing():
                      ("imu_gap:abc-2", "not a number"), ("imu_gap:3", "window"), ("lidar_block", "argument")]:
         with pytest.raises(ConfigError, match=msg):
             parse_faults(bad)
+
+
+def test_lidar_points_lie_on_the_world_at_their_own_ground_truth_pose(faulty):
+    """End-to-end frame check: PointCloud2 points (L) -> T_IL from the metadata -> per-point pose
+    from the ground truth at stamp + t -> on a world surface (within the 2 cm range noise)."""
+    from r2live_ti.sim.trajectory import build_trajectory
+    from r2live_ti.sim.world import build_world
+
+    _, _, (msgs, meta, _, _) = faulty
+    world = build_world("demo", 0)
+    traj = build_trajectory(world.waypoints, SCENARIOS["demo"].motion, seed=0, clearance_fn=world.min_distance)
+    T_IL = np.array(meta["calibration"]["T_IL"])
+    for _, cloud in msgs["/lidar"][-3:]:  # the platform is walking by now
+        arr = np.frombuffer(bytes(cloud.data), np.dtype({"names": ["x", "y", "z", "t"],
+                                                         "formats": ["<f4", "<f4", "<f4", "<u4"],
+                                                         "offsets": [0, 4, 8, 16], "itemsize": cloud.point_step}))
+        p_L = np.stack([arr["x"], arr["y"], arr["z"]], 1).astype(np.float64)[::20]
+        t = (stamp(cloud) - EPOCH + arr["t"][::20].astype(np.int64)) / 1e9
+        R_GI, p_GI = traj.pose(t)
+        p_I = p_L @ T_IL[:3, :3].T + T_IL[:3, 3]
+        p_G = np.einsum("mij,mj->mi", R_GI, p_I) + p_GI
+        d = world.min_distance(p_G)
+        assert np.median(d) < 0.02 and np.percentile(d, 90) < 0.04
+        # a wrong extrinsic (e.g. dropping p_IL) is visible at this level
+        d_bad = world.min_distance(np.einsum("mij,mj->mi", R_GI, p_L) + p_GI)
+        assert np.median(d_bad) > np.median(d) + 0.005

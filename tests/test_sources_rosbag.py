@@ -241,6 +241,9 @@ def test_ros2_bags(tmp_path, storage):
     cal = src.calibration()
     assert {k: cal[k] for k in F.CALIBRATION} == F.CALIBRATION
     assert src.report.errors == []
+    if storage == "sqlite3":  # the .db3 file inside the folder opens the bag too
+        (db,) = man.path.glob("*.db3")
+        assert {t.topic: t.count for t in open_source(db).topics()} == {k: v[1] for k, v in info.items()}
 
 
 def test_ros2_bag_folder_needs_metadata(tmp_path):
@@ -277,3 +280,68 @@ def test_real_bag_and_a_cut_copy(tmp_path):
     assert {t.topic: t.count for t in cut_src.topics()} == dict(expected)
     n = sum(1 for _ in cut_src)
     assert n == expected["ORB-SLAM"] and cut_src.report.truncated
+
+
+# ------------------------------------------------------------------------------------------
+# Livox fast path (NumPy view of the points) against rosbags' generic deserialiser
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("encoding,ros_version,msgtype", [("ros1", 1, "livox_ros_driver/msg/CustomMsg"),
+                                                          ("cdr", 2, "livox_ros_driver2/msg/CustomMsg")])
+def test_livox_fast_path_matches_generic(encoding, ros_version, msgtype):
+    from r2live_ti.io.schemas import msgdef, typestore
+    from r2live_ti.io.sources.common import fast_deserializer
+
+    ts = typestore(ros_version)
+    T = ts.types
+    P = T[msgtype.replace("CustomMsg", "CustomPoint")]
+    stamp = T["builtin_interfaces/msg/Time"](sec=12, nanosec=345)
+    hdr = T["std_msgs/msg/Header"](seq=3, stamp=stamp, frame_id="livox_frame") if ros_version == 1 else \
+        T["std_msgs/msg/Header"](stamp=stamp, frame_id="livox_frame")
+    pts = F.livox_points(4, 37)
+    msg = T[msgtype](hdr, 12_000_000_345, len(pts), 2, np.zeros(3, np.uint8),
+                     [P(int(p["offset_time"]), float(p["x"]), float(p["y"]), float(p["z"]), int(p["reflectivity"]),
+                        int(p["tag"]), int(p["line"])) for p in pts])
+    raw = bytes(ts.serialize_ros1(msg, msgtype) if encoding == "ros1" else ts.serialize_cdr(msg, msgtype))
+    fast = fast_deserializer(msgtype, encoding, msgdef(msgtype, ros_version))
+    assert fast is not None
+    got = fast(raw)
+    assert (got.header.stamp.sec, got.header.stamp.nanosec, got.header.frame_id) == (12, 345, "livox_frame")
+    assert (got.timebase, got.point_num, got.lidar_id) == (12_000_000_345, 37, 2)
+    for name in ("offset_time", "x", "y", "z", "reflectivity", "tag", "line"):
+        np.testing.assert_array_equal(got.points[name], pts[name])
+    with pytest.raises(ValueError):
+        fast(raw[:-3])  # fewer bytes than the points need
+    other = msgdef(msgtype, ros_version).replace("uint8 line", "uint8 line\nuint8 extra")
+    assert fast_deserializer(msgtype, encoding, other) is None  # not the public layout: generic path
+
+
+def test_livox_bag_uses_the_fast_path(livox_bag):
+    (msg,) = open_source(livox_bag.path).raw_of("/livox/lidar", 1)
+    assert isinstance(msg.points, np.ndarray) and msg.points.shape == (50,)
+
+
+def test_bag_cut_between_records_is_truncated(tmp_path, livox_bag):
+    ends = F.ros1_message_ends(livox_bag.path)
+    chunks = F.ros1_chunks(livox_bag.path)
+    cut = chunks[2][0]  # exactly where the third chunk record starts
+    (tmp_path / "b.bag").write_bytes(livox_bag.path.read_bytes()[:cut])
+    src = open_source(tmp_path / "b.bag")
+    assert sum(1 for _ in src) == sum(1 for _t, _s, end, _lt in ends if end <= cut)
+    assert src.report.truncated and any(f"at byte {cut} before the index" in e for e in src.report.errors)
+
+
+def test_ros2_bag_without_stored_definitions(tmp_path):
+    import sqlite3
+
+    man = F.build_ros2_bag(tmp_path / "nodefs", storage="sqlite3")
+    (db,) = man.path.glob("*.db3")
+    con = sqlite3.connect(db)
+    con.execute("DELETE FROM message_definitions")  # like bags recorded before ROS2 Iron
+    con.commit()
+    con.close()
+    src = open_source(man.path)
+    counts = Counter(r.topic for r in src)
+    # the standard types and the Livox CustomMsg come from the default typestore (ROS2 Humble + our schemas)
+    assert counts == Counter({"/imu": 100, "/livox/lidar": 5, "/ground_truth": 10})
+    assert src.report.errors == []

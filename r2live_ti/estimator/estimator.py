@@ -271,8 +271,8 @@ class Estimator:
         tm: dict[str, float] = {"propagate": self._prop_ms}
         self._prop_ms = 0.0
         t_start = time.perf_counter()
-        # 1. preprocess: stride, finite, LiDAR -> IMU frame, downsample
-        pts_I, t_pts = self._preprocess(scan)
+        # 1. preprocess: stride, finite, LiDAR -> IMU frame, downsample (map set and update subset)
+        pts_I, t_pts, upd = self._preprocess(scan)
         t1 = time.perf_counter()
         tm["preprocess"] = (t1 - t_start) * 1e3
         # 2. deskew to the scan end
@@ -282,13 +282,13 @@ class Estimator:
         self._steps.clear()
         t2 = time.perf_counter()
         tm["deskew"] = (t2 - t1) * 1e3
-        health = {"n_points_raw": scan.num_points, "n_points": int(pts_I.shape[0]),
+        health = {"n_points_raw": scan.num_points, "n_points": int(upd.size), "n_points_map": int(pts_I.shape[0]),
                   "imu_gap": bool(self._gap_since_frame)}
         self._gap_since_frame = False
         # 3. iterated update (the first scan after initialisation only builds the map)
         result = None
         if self._map_built:
-            result = self._update(pts_I, health)
+            result = self._update(pts_I[upd], health)
         t3 = time.perf_counter()
         tm["update"] = (t3 - t2) * 1e3
         # 4. map: insert at the updated pose, evict far voxels
@@ -296,16 +296,23 @@ class Estimator:
         tm["total"] = (time.perf_counter() - t_start) * 1e3 + tm["propagate"]
         self._finish_frame(scan, t_end, tm, health)
 
-    def _preprocess(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray]:
+    def _preprocess(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(points (M,3) f64 in I at their own times, their times (s), indices of the update subset).
+
+        The M points are the scan downsampled at lidar.map_insert_voxel_m (inserted into the map);
+        the update subset is that set downsampled again at lidar.downsample_voxel_m.
+        """
         lc = self.cfg.lidar
         p_L = scan.points_xyz[::lc.point_stride]
         dt = scan.time_offset_s[::lc.point_stride]
         ok = np.all(np.isfinite(p_L), axis=1) & np.isfinite(dt)
         p_L, dt = p_L[ok], dt[ok]
-        keep = voxel_downsample_indices(p_L, lc.downsample_voxel_m)
-        p_I = transform_points(self.R_IL, self.p_IL, p_L[keep])
-        t = self._t(scan.stamp_ns) + dt[keep].astype(np.float64)
-        return p_I, t
+        fine = lc.map_insert_voxel_m if 0.0 < lc.map_insert_voxel_m < lc.downsample_voxel_m else lc.downsample_voxel_m
+        keep = voxel_downsample_indices(p_L, fine)
+        p_L, dt = p_L[keep], dt[keep]
+        upd = np.arange(keep.size) if fine == lc.downsample_voxel_m else voxel_downsample_indices(p_L, lc.downsample_voxel_m)
+        p_I = transform_points(self.R_IL, self.p_IL, p_L)
+        return p_I, self._t(scan.stamp_ns) + dt.astype(np.float64), upd
 
     def _update_models(self, pts_I: np.ndarray) -> list:
         """The measurement models of this frame (camera models will join here)."""

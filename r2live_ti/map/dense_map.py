@@ -7,7 +7,7 @@ that had one, the mean intensity, and the hit counts. Voxels are grouped in cubi
 the voxel). Pure NumPy, vectorised per batch:
 
 1. voxel indices `floor(p / voxel_m)` packed into one int64 per point (relative to the batch's
-   minimum, so the key never overflows), reduced with `np.unique` + `np.bincount`;
+   minimum, so the key never overflows), sorted once, and reduced run by run (`np.add.reduceat`);
 2. the unique voxels are split by tile and appended to that tile's pending list; a tile merges its
    pending cells into its sorted main arrays once they reach half its size (amortised O(1) copies);
 3. when more than `dense_max_tiles_in_memory` tiles or `dense_max_voxels_in_memory` voxels are in
@@ -75,7 +75,7 @@ def height_colours(z: np.ndarray, z_lo: float, z_hi: float) -> np.ndarray:
 
 @dataclass
 class Cells:
-    """Aggregates of voxels of one tile (parallel arrays). `keys` = lx + V*(ly + V*lz)."""
+    """Aggregates of voxels of one tile (parallel arrays). `keys` = (lx*V + ly)*V + lz."""
 
     keys: np.ndarray  # int32/int64 (n,)
     xyz: np.ndarray  # float32 (n,3) mean position, m
@@ -99,6 +99,9 @@ class Cells:
             return parts[0]
         return Cells(*(np.concatenate([getattr(p, f) for p in parts]) for f in Cells.FIELDS))
 
+    def copy(self) -> "Cells":
+        return Cells(*(getattr(self, f).copy() for f in self.FIELDS))
+
     def nbytes(self) -> int:
         return sum(getattr(self, f).nbytes for f in self.FIELDS)
 
@@ -110,26 +113,73 @@ def segment_dtype(key_dtype) -> np.dtype:
                      ("inten", "<f4"), ("ni", "<u4")])
 
 
-def _weighted_mean(inv: np.ndarray, values: np.ndarray, w: np.ndarray, wsum: np.ndarray, m: int) -> np.ndarray:
-    s = np.bincount(inv, weights=values.astype(np.float64) * w, minlength=m)
-    return np.divide(s, wsum, out=np.zeros(m), where=wsum > 0)
+def _segment_mean(values: np.ndarray, w: np.ndarray, start: np.ndarray, wsum: np.ndarray) -> np.ndarray:
+    """Per-run weighted means of sorted values (runs begin at `start`); 0 where a run's weight is 0."""
+    v = values.astype(np.float64)
+    sums = np.add.reduceat(v * (w[:, None] if v.ndim == 2 else w), start, axis=0)
+    den = wsum[:, None] if v.ndim == 2 else wsum
+    return np.divide(sums, den, out=np.zeros_like(sums), where=den > 0)
+
+
+def run_starts(sorted_keys: np.ndarray) -> np.ndarray:
+    """Indices where a new key begins in a sorted key array."""
+    if sorted_keys.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
 
 
 def reduce_cells(c: Cells) -> Cells:
-    """Merge cells with equal keys (count-weighted means); result sorted by key."""
-    uk, first, inv = np.unique(c.keys, return_index=True, return_inverse=True)
-    m = uk.shape[0]
-    if m == len(c):
-        return c.take(first)
-    n = np.bincount(inv, weights=c.n, minlength=m)
-    nrgb = np.bincount(inv, weights=c.nrgb, minlength=m)
-    ni = np.bincount(inv, weights=c.ni, minlength=m)
-    w, wr, wi = c.n.astype(np.float64), c.nrgb.astype(np.float64), c.ni.astype(np.float64)
-    xyz = np.stack([_weighted_mean(inv, c.xyz[:, k], w, n, m) for k in range(3)], axis=1)
-    rgb = np.stack([_weighted_mean(inv, c.rgb[:, k], wr, nrgb, m) for k in range(3)], axis=1)
-    inten = _weighted_mean(inv, c.inten, wi, ni, m)
-    return Cells(uk, xyz.astype(np.float32), n.astype(np.uint32), rgb.astype(np.float32),
+    """Merge cells with equal keys (count-weighted means); result sorted by key.
+
+    The sort is stable, so concatenated runs that are already sorted (pending batches of a tile)
+    are merged cheaply (timsort) and equal keys are combined in arrival order (deterministic).
+    """
+    order = np.argsort(c.keys, kind="stable")
+    s = c.take(order)
+    start = run_starts(s.keys)
+    if start.shape[0] == len(s):
+        return s
+    n = np.add.reduceat(s.n.astype(np.float64), start)
+    nrgb = np.add.reduceat(s.nrgb.astype(np.float64), start)
+    ni = np.add.reduceat(s.ni.astype(np.float64), start)
+    xyz = _segment_mean(s.xyz, s.n.astype(np.float64), start, n)
+    rgb = _segment_mean(s.rgb, s.nrgb.astype(np.float64), start, nrgb)
+    inten = _segment_mean(s.inten, s.ni.astype(np.float64), start, ni)
+    return Cells(s.keys[start], xyz.astype(np.float32), n.astype(np.uint32), rgb.astype(np.float32),
                  nrgb.astype(np.uint32), inten.astype(np.float32), ni.astype(np.uint32))
+
+
+def _blend(m1: np.ndarray, w1: np.ndarray, m2: np.ndarray, w2: np.ndarray) -> np.ndarray:
+    """Count-weighted mean of two means (f64), 0 where both counts are 0."""
+    w1, w2 = w1.astype(np.float64), w2.astype(np.float64)
+    tot = w1 + w2
+    f = np.divide(w2, tot, out=np.zeros_like(tot), where=tot > 0)
+    if m1.ndim == 2:
+        f = f[:, None]
+    return m1 + (m2.astype(np.float64) - m1) * f
+
+
+def merge_sorted(main: Cells, new: Cells) -> Cells:
+    """Merge `new` into `main` (both sorted, unique keys): O(len(main) + len(new) log len(main)).
+
+    Voxels present in both are combined in place (count-weighted means); the others are inserted
+    at their sorted positions. `main`'s arrays are modified; the returned Cells may be new arrays.
+    """
+    pos = np.searchsorted(main.keys, new.keys)
+    hit = pos < len(main)
+    hit[hit] = main.keys[pos[hit]] == new.keys[hit]
+    if hit.any():
+        i = pos[hit]
+        nm, nn = main.take(i), new.take(hit)
+        main.xyz[i] = _blend(nm.xyz.astype(np.float64), nm.n, nn.xyz, nn.n)
+        main.rgb[i] = _blend(nm.rgb.astype(np.float64), nm.nrgb, nn.rgb, nn.nrgb)
+        main.inten[i] = _blend(nm.inten.astype(np.float64), nm.ni, nn.inten, nn.ni)
+        main.n[i], main.nrgb[i], main.ni[i] = nm.n + nn.n, nm.nrgb + nn.nrgb, nm.ni + nn.ni
+    if hit.all():
+        return main
+    miss = ~hit
+    ins = pos[miss]
+    return Cells(*(np.insert(getattr(main, f), ins, getattr(new, f)[miss], axis=0) for f in Cells.FIELDS))
 
 
 class _Tile:
@@ -156,8 +206,8 @@ class _Tile:
 
     def compact(self) -> Cells | None:
         if self.pending:
-            parts = ([self.main] if self.main is not None else []) + self.pending
-            self.main = reduce_cells(Cells.concat(parts))
+            new = reduce_cells(Cells.concat(self.pending))
+            self.main = new if self.main is None else merge_sorted(self.main, new)
             self.pending, self.n_pending = [], 0
         return self.main
 
@@ -189,19 +239,21 @@ def _unpack_tile(k: int) -> tuple[int, int, int]:
     return (int(k >> 42) - _TILE_BIAS, int((k >> 21) & m) - _TILE_BIAS, int(k & m) - _TILE_BIAS)
 
 
-def _unique_voxels(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unique rows of int64 voxel indices (m,3) and the inverse map, via one packed int64 key."""
+def _sort_voxels(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Order that sorts int64 voxel indices (n,3) lexicographically (x, then y, then z), and the
+    starts of runs of equal voxels in that order. Uses one packed int64 key relative to the batch
+    minimum (never overflows for real scans); an absurdly spread batch takes np.lexsort."""
     vmin = v.min(axis=0)
     span = v.max(axis=0) - vmin + 1
-    if int(span[0]) * int(span[1]) * int(span[2]) >= (1 << 62):  # absurdly spread batch: slow path
-        return np.unique(v, axis=0, return_inverse=True)
-    r = v - vmin
-    key = (r[:, 0] * span[1] + r[:, 1]) * span[2] + r[:, 2]
-    uk, inv = np.unique(key, return_inverse=True)
-    vz = uk % span[2]
-    t = uk // span[2]
-    vox = np.stack([t // span[1], t % span[1], vz], axis=1) + vmin
-    return vox, inv
+    if int(span[0]) * int(span[1]) * int(span[2]) < (1 << 62):
+        r = v - vmin
+        key = (r[:, 0] * span[1] + r[:, 1]) * span[2] + r[:, 2]
+        order = np.argsort(key)
+        return order, run_starts(key[order])
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+    vs = v[order]
+    new = np.concatenate([[True], np.any(vs[1:] != vs[:-1], axis=1)])
+    return order, np.flatnonzero(new)
 
 
 def _weighted_percentiles(values: np.ndarray, weights: np.ndarray, qs: tuple[float, ...]) -> list[float]:
@@ -271,7 +323,7 @@ class DenseMap:
                 f.unlink()
         meta = {"format": TILE_FORMAT, "version": TILE_FORMAT_VERSION, "voxel_m": self.voxel_m,
                 "tile_m": self.tile_m, "tile_vox": self.tile_vox,
-                "key": "lx + tile_vox*(ly + tile_vox*lz), local voxel index inside the tile",
+                "key": "(lx*tile_vox + ly)*tile_vox + lz, local voxel index inside the tile",
                 "tile_origin": "tile (tx, ty, tz) covers [t*tile_m, (t+1)*tile_m) per axis, frame G"}
         tmp = self.tile_dir / (META_NAME + ".tmp")
         tmp.write_text(json.dumps(meta, indent=2))
@@ -364,7 +416,7 @@ class DenseMap:
         has_rgb = None
         if rgb is not None:
             has_rgb = np.ones(n, bool) if rgb_mask is None else np.asarray(rgb_mask, bool)
-            rgb = np.asarray(rgb, np.float64)
+            rgb = np.asarray(rgb)
         if not keep.all():
             p = p[keep]
             rgb, has_rgb = (rgb[keep], has_rgb[keep]) if rgb is not None else (None, None)
@@ -372,32 +424,37 @@ class DenseMap:
         return p, rgb, has_rgb, intensity
 
     def _batch_cells(self, p, rgb, has_rgb, inten) -> Iterator[tuple[tuple[int, int, int], Cells]]:
-        """Steps 1-2 of the module doc: reduce a batch to unique voxels, split them by tile."""
+        """Steps 1-2 of the module doc: reduce a batch to unique voxels, split them by tile.
+
+        Voxels come out sorted lexicographically; the local key (lx*V + ly)*V + lz keeps that order
+        inside a tile, so every tile receives a sorted run of unique keys."""
         V = self.tile_vox
-        vox, inv = _unique_voxels(np.floor(p / self.voxel_m).astype(np.int64))
-        m = vox.shape[0]
-        cnt = np.bincount(inv, minlength=m).astype(np.float64)
-        xyz = np.stack([np.bincount(inv, weights=p[:, k], minlength=m) for k in range(3)], axis=1) / cnt[:, None]
-        zeros3, zeros1 = np.zeros((m, 3), np.float32), np.zeros(m, np.float32)
-        rgb_mean, nrgb = zeros3, np.zeros(m, np.uint32)
+        v = np.floor(p / self.voxel_m).astype(np.int64)
+        order, start = _sort_voxels(v)
+        m = start.shape[0]
+        cnt = np.diff(np.append(start, len(order))).astype(np.float64)
+        xyz = np.add.reduceat(p[order], start, axis=0) / cnt[:, None]
+        rgb_mean, nrgb = np.zeros((m, 3), np.float32), np.zeros(m, np.uint32)
         if rgb is not None and has_rgb.any():
-            w = has_rgb.astype(np.float64)
-            nr = np.bincount(inv, weights=w, minlength=m)
-            rgb_mean = np.stack([_weighted_mean(inv, rgb[:, k], w, nr, m) for k in range(3)], axis=1).astype(np.float32)
+            w = has_rgb[order].astype(np.float64)
+            nr = np.add.reduceat(w, start)
+            rgb_mean = _segment_mean(rgb[order], w, start, nr).astype(np.float32)
             nrgb = nr.astype(np.uint32)
-        inten_mean, ni = zeros1, np.zeros(m, np.uint32)
+        inten_mean, ni = np.zeros(m, np.float32), np.zeros(m, np.uint32)
         if inten is not None:
-            inten_mean = (np.bincount(inv, weights=inten, minlength=m) / cnt).astype(np.float32)
+            inten_mean = (np.add.reduceat(inten[order], start) / cnt).astype(np.float32)
             ni = cnt.astype(np.uint32)
+        vox = v[order[start]]
         tile = np.floor_divide(vox, V)
         loc = vox - tile * V
-        lkey = (loc[:, 0] + V * (loc[:, 1] + V * loc[:, 2])).astype(self._key_dtype)
-        cells = Cells(lkey, xyz.astype(np.float32), cnt.astype(np.uint32), rgb_mean, nrgb, inten_mean, ni)
-        utk, tinv = np.unique(_pack_tiles(tile), return_inverse=True)
-        order = np.argsort(tinv, kind="stable")
-        bounds = np.searchsorted(tinv[order], np.arange(utk.shape[0] + 1))
-        for j in range(utk.shape[0]):
-            yield _unpack_tile(int(utk[j])), cells.take(order[bounds[j]:bounds[j + 1]])
+        lkey = ((loc[:, 0] * V + loc[:, 1]) * V + loc[:, 2]).astype(self._key_dtype)
+        tk = _pack_tiles(tile)
+        by_tile = np.argsort(tk, kind="stable")  # one permutation; each tile is then a contiguous, sorted slice
+        tk = tk[by_tile]
+        cells = Cells(lkey, xyz.astype(np.float32), cnt.astype(np.uint32), rgb_mean, nrgb, inten_mean, ni).take(by_tile)
+        bounds = np.append(run_starts(tk), m)
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            yield _unpack_tile(int(tk[a])), cells.take(slice(a, b)).copy()  # copy: don't pin the whole batch
 
     def _enforce_budget(self, sensor_p_G) -> None:
         """Step 3: flush least recently touched tiles (ties: farthest from the sensor) over budget."""
@@ -481,7 +538,7 @@ class DenseMap:
         parts = [c for c in (self._load_segment(p) for p in paths) if c is not None]
         tile = self._tiles.get(coords)
         if tile is not None and tile.compact() is not None:
-            parts.append(tile.main)
+            parts.append(tile.main.copy() if not parts else tile.main)  # never hand out the live arrays
         if not parts:
             return None
         return reduce_cells(Cells.concat(parts)) if len(parts) > 1 else parts[0]

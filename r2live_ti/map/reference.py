@@ -141,33 +141,47 @@ class NumpyVoxelMap:
     def _insert_sorted(self, batch) -> tuple[int, int]:
         # Voxels in ascending packed order; inside a voxel, points in input order. A point is
         # stored unless the voxel is full or it lies within insert_min_dist_m of a stored point.
+        # Vectorised over voxels in rounds: round r offers every voxel its r-th batch point, which
+        # is exactly the sequential rule because voxels do not interact.
+        rows, dropped = self._claim_rows(batch)
+        ok = rows >= 0
+        rows, offs = rows[ok], batch.offsets[:-1][ok]
+        seg = (batch.offsets[1:] - batch.offsets[:-1])[ok]
+        cnt = self._cnt[rows].copy()
         min_d2 = float(self.map_cfg.insert_min_dist_m) ** 2
-        limit = hard_limit(self.capacity)
-        inserted = dropped = 0
         pts64 = batch.points.astype(np.float64)
+        inserted = 0
+        slots = np.arange(self.n_slots)
+        for r in range(int(seg.max()) if len(seg) else 0):
+            act = np.flatnonzero((seg > r) & (cnt < self.n_slots))
+            if len(act) == 0:
+                continue
+            p = pts64[offs[act] + r]
+            stored = self._pts[rows[act]].astype(np.float64) - p[:, None, :]
+            d2 = np.where(slots[None, :] < cnt[act, None], np.einsum("anj,anj->an", stored, stored), np.inf)
+            keep = act[d2.min(axis=1) >= min_d2] if min_d2 > 0.0 else act
+            self._pts[rows[keep], cnt[keep]] = batch.points[offs[keep] + r]
+            cnt[keep] += 1
+            inserted += len(keep)
+        self._cnt[rows] = cnt
+        return inserted, dropped
+
+    def _claim_rows(self, batch) -> tuple[np.ndarray, int]:
+        """Row of every batch voxel (-1 where refused: no new voxel beyond the hard limit)."""
+        limit = hard_limit(self.capacity)
+        rows = np.full(len(batch.packed), -1, np.int64)
+        dropped = 0
+        seg = batch.offsets[1:] - batch.offsets[:-1]
         for u, pk in enumerate(batch.packed.tolist()):
-            lo, hi = int(batch.offsets[u]), int(batch.offsets[u + 1])
             row = self._row_of.get(pk)
             if row is None:
                 if len(self._row_of) >= limit:
-                    dropped += hi - lo
+                    dropped += int(seg[u])
                     continue
                 row = self._new_row(batch.keys[u], pk)
                 self._index_dirty = True
-            cnt = int(self._cnt[row])
-            for i in range(lo, hi):
-                if cnt >= self.n_slots:
-                    break
-                p = pts64[i]
-                if cnt and min_d2 > 0.0:
-                    d = self._pts[row, :cnt].astype(np.float64) - p
-                    if np.min(np.einsum("ij,ij->i", d, d)) < min_d2:
-                        continue
-                self._pts[row, cnt] = batch.points[i]
-                cnt += 1
-                inserted += 1
-            self._cnt[row] = cnt
-        return inserted, dropped
+            rows[u] = row
+        return rows, dropped
 
     def evict_far(self, sensor_p_G: np.ndarray) -> int:
         """Evict voxels whose centre is farther than evict_radius_m from the sensor; returns #evicted."""

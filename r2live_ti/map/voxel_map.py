@@ -27,7 +27,7 @@ from ..config import LidarConfig, MapConfig
 from ..errors import ConfigError, RuntimeBackendError
 from .common import (LOAD_EVICT, REJECT_REASONS, SIGMA2_FLOOR_FRAC, LidarNormalEquations,
                      UpdateParams, as_points, as_pose, empty_normal_equations, group_by_voxel,
-                     hard_limit, pack_keys, plan_room, unpack_keys)
+                     hard_limit, pack_keys, plan_room, unpack_keys, voxel_keys)
 from .reference import NumpyVoxelMap
 
 log = logging.getLogger(__name__)
@@ -156,6 +156,7 @@ class TaichiVoxelMap:
         self._prm = np.zeros(self._lu.PRM_LEN)
         self._result = np.zeros(self._lu.NSLOT)
         self._dummy_dbg = np.zeros((1, self._lu.DBG_LEN))
+        self._order_cache = None
         self.stats = {"syncs": 0, "evictions": 0, "evicted_voxels": 0, "rebuilds": 0, "inserted": 0,
                       "dropped_full": 0, "dropped_invalid": 0, "load_factor": 0.0, "tombstones": 0,
                       "table_slots": T}
@@ -316,17 +317,32 @@ class TaichiVoxelMap:
         if m == 0:
             return empty_normal_equations(0)
         n_chunks, chunk = self._chunks(m)
+        sorted_pts, perm = self._voxel_order(pts)
         dbg = np.full((m, lu.DBG_LEN), np.nan) if debug else self._dummy_dbg
-        lu.lidar_pass(*self._table(), self._pcount, self._ppts, pts, self._fill_prm(R, t, o, prm),
+        lu.lidar_pass(*self._table(), self._pcount, self._ppts, sorted_pts, self._fill_prm(R, t, o, prm),
                       self._partial, self._result, dbg, self._tmask, n_chunks, chunk,
                       prm.k, prm.neighbours, bool(debug))
         self._sync()
         out = unpack_result(self._result, m)
         if debug:
-            reason = dbg[:, 0].astype(np.int32)
-            out.valid, out.residual_m, out.normal_G = reason == 0, dbg[:, 1].copy(), dbg[:, 2:5].copy()
-            out.plane_d_m, out.weight = dbg[:, 5].copy(), dbg[:, 6].copy()
+            back = np.empty_like(dbg)
+            back[perm] = dbg                      # rows back in the caller's point order
+            reason = back[:, 0].astype(np.int32)
+            out.valid, out.residual_m, out.normal_G = reason == 0, back[:, 1], back[:, 2:5]
+            out.plane_d_m, out.weight = back[:, 5], back[:, 6]
         return out
+
+    def _voxel_order(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The points sorted by voxel key (memory locality: neighbouring queries share voxels,
+        which halves the pass on the CPU) and the permutation. The ESIKF passes the same scan on
+        every iteration, so the order is cached and reused while the points are unchanged."""
+        last = self._order_cache
+        if last is not None and last[0].shape == pts.shape and np.array_equal(last[0], pts):
+            return last[1], last[2]
+        keys, _ = voxel_keys(pts, self.params.voxel_size_m)
+        perm = np.argsort(pack_keys(keys), kind="stable")
+        self._order_cache = (pts.copy(), np.ascontiguousarray(pts[perm]), perm)
+        return self._order_cache[1], perm
 
 
 def unpack_result(res: np.ndarray, n_queried: int) -> LidarNormalEquations:

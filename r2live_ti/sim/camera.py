@@ -116,7 +116,10 @@ class CameraModel:
         xy = target.copy()
         for _ in range(iterations):
             r = self.distort(xy) - target
-            step = np.linalg.solve(self._distort_jacobian(xy), r[..., None])[..., 0]
+            j = self._distort_jacobian(xy)
+            det = j[:, 0, 0] * j[:, 1, 1] - j[:, 0, 1] * j[:, 1, 0]
+            step = np.stack([j[:, 1, 1] * r[:, 0] - j[:, 0, 1] * r[:, 1],
+                             j[:, 0, 0] * r[:, 1] - j[:, 1, 0] * r[:, 0]], axis=1) / det[:, None]
             xy -= step
             if np.max(np.abs(step)) < 1e-14:
                 break

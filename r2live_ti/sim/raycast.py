@@ -29,6 +29,7 @@ log = logging.getLogger(__name__)
 GRID_PAD_M = 0.5
 AABB_PAD_M = 1e-4  # quads enter every cell their box (grown by this) touches; > kernel edge eps
 EDGE_EPS_M = 1e-7
+DEFAULT_CELL_M = (1.5, 1.5, 1.5)  # measured best of 0.5-2 m on the building world (benchmarks/bench_sim_raycast.py)
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,7 +151,7 @@ def _unit_rows(d: np.ndarray) -> np.ndarray:
 class RayCaster:
     """Taichi ray caster of one world (requires `r2live_ti.runtime.init` first)."""
 
-    def __init__(self, world: World, *, cell_m=(1.0, 1.0, 1.0)):
+    def __init__(self, world: World, *, cell_m=DEFAULT_CELL_M):
         from .. import runtime  # noqa: PLC0415
 
         if runtime.current_arch() is None:

@@ -8,7 +8,8 @@ Default rig (Livox Avia-like, the R2LIVE handheld device):
 - LiDAR "avia": p_IL = [0.04, 0.02, -0.03] m, R_IL = I (the Avia's own IMU; FAST-LIO's Avia
   extrinsic is a pure translation of this size). "velodyne32" / "ouster64": mounted 0.12 m above
   the IMU and yawed by 1 deg. 10 Hz, first sweep starting `lidar_phase_s` after t = 0.
-- Camera: 640 x 512 pinhole-radtan (intrinsics from camera.CameraModel defaults), looking forward
+- Camera: 640 x 512 pinhole-radtan (camera.CameraModel defaults unless `camera_calibration` gives a
+  calibration "camera" dict), bgr8 (or mono8), looking forward
   (z_C = x_I, x_C = -y_I, y_C = -z_I), rotated from that nominal mount by a fixed small rotation
   Exp([0.010, -0.015, 0.005]) rad, p_IC = [0.06, -0.03, 0.04] m. 20 Hz, first exposure
   `camera_phase_s` after t = 0; time offset from the faults (`time_offset:S`).
@@ -66,6 +67,7 @@ class SensorRig:
     p_IL: np.ndarray | None = None
     camera_rate_hz: float = 20.0
     camera_encoding: str = "bgr8"  # bgr8 (colours for the dense map) or mono8
+    camera_calibration: dict | None = None  # calibration "camera" dict; None = CameraModel defaults
     camera_phase_s: float = 0.0071
     R_IC: np.ndarray = field(default_factory=lambda: R_IC_NOMINAL @ exp_so3([0.010, -0.015, 0.005]))
     p_IC: np.ndarray = field(default_factory=lambda: np.array([0.06, -0.03, 0.04]))

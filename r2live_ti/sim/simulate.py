@@ -131,17 +131,25 @@ class _Sensors:
 
     def __init__(self, world, rig: SensorRig, with_camera: bool):
         from .camera import CameraModel  # noqa: PLC0415 - ray casting needs Taichi
+        from .lidar import lidar_spec  # noqa: PLC0415
         from .raycast import RayCaster  # noqa: PLC0415
 
         self.caster = RayCaster(world)
         self.rig = rig
-        self.camera_model = CameraModel() if with_camera else None
+        self.lidar_spec = lidar_spec(rig.lidar_model, range_noise_m=rig.lidar_range_noise_m,
+                                     scan_period_s=1.0 / rig.lidar_rate_hz)
+        cam = rig.camera_calibration
+        self.camera_model = None if not with_camera else (
+            CameraModel.from_calibration(cam) if cam is not None else CameraModel())
 
     def scan(self, pose_fn, t0_s: float, rng):
         from .lidar import simulate_scan  # noqa: PLC0415
 
-        return simulate_scan(self.caster, pose_fn, t0_s, rng, model=self.rig.lidar_model,
-                             range_noise_m=self.rig.lidar_range_noise_m)
+        r = simulate_scan(self.caster, pose_fn, t0_s, rng, self.lidar_spec)
+        return r.points_L, r.time_offset_s, r.intensity, r.ring
+
+    def lidar_calibration(self) -> dict:
+        return dict(self.lidar_spec.to_calibration(), rate_hz=self.rig.lidar_rate_hz)
 
     def image(self, R_GC, p_GC, rng, exposure: float) -> np.ndarray:
         return self.camera_model.render(self.caster, R_GC, p_GC, rng, exposure,
@@ -193,8 +201,7 @@ def _calibration(ctx: _Ctx) -> dict:
     topics = {"imu": TOPICS["imu"], "lidar": TOPICS["lidar"], "ground_truth": TOPICS["ground_truth"]}
     cal = {"T_IL": transform(rig.R_IL, rig.p_IL), "imu": rig.imu.calibration(),
            "gravity_m_s2": rig.gravity_m_s2,
-           "lidar": {"model": rig.lidar_model, "range_noise_m": rig.lidar_range_noise_m,
-                     "rate_hz": rig.lidar_rate_hz},
+           "lidar": ctx.sensors.lidar_calibration(),
            "topics": topics, "stamp_epoch_ns": STAMP_EPOCH_NS}
     if ctx.camera:
         cal["T_IC"] = transform(rig.R_IC, rig.p_IC)

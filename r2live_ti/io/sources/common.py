@@ -12,7 +12,13 @@ A container source only knows how to walk its file and hand out raw messages
   counts what still arrives too late, skips duplicates (same topic, same stamp) and reports
   forward time jumps larger than `IoConfig.max_time_jump_s`.
 - `ContainerSource`: the common `Source` implementation the three containers subclass.
+- `fast_deserializer`: Livox CustomMsg (ROS1 or CDR bytes) -> points as a NumPy structured view.
 - `parse_calibration_values`: JSON/YAML strings in metadata records -> Python values.
+
+Damage counters used (DamageReport.skipped): undecodable, duplicate_stamp, out_of_order,
+bad_stamp, unsupported_encoding, unknown_channel / unknown_connection, damaged_chunk,
+damaged_bytes (bytes jumped over while re-synchronising). Time jumps lose nothing and are counted
+under repaired["time_jump"] (DamageReport has no counter for notes), with a warning each.
 """
 from __future__ import annotations
 
@@ -20,11 +26,13 @@ import dataclasses
 import heapq
 import json
 import logging
+import struct
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
+import numpy as np
 import yaml
 
 from ...config import IoConfig
@@ -219,7 +227,9 @@ class TimeOrderBuffer:
         self._seq = 0
         self._newest_ns: int | None = None
         self._released_ns: int | None = None
-        self._stamps: dict[str, set[int]] = {}  # per topic: stamps held or equal to the last release
+        # per topic: stamps held or equal to the last release (a set, and a heap to evict them)
+        self._stamps: dict[str, set[int]] = {}
+        self._stamp_heaps: dict[str, list[int]] = {}
         self._topic_max_ns: dict[str, int] = {}
         self._jumps: Counter = Counter()
 
@@ -232,10 +242,12 @@ class TimeOrderBuffer:
         if self._released_ns is not None and t < self._released_ns:
             lag_s = (self._released_ns - t) * 1e-9
             self.damage.skip("out_of_order", topic,
-                             f"message stamped {t} ns arrived {lag_s:.3f} s after newer data was released; skipped")
+                             f"message stamped {t} ns arrived {lag_s:.3f} s after newer data was released; skipped "
+                             "(if a whole topic is affected, its stamps are in another clock than the others)")
             return []
         self._check_jump(topic, t)
         seen.add(t)
+        heapq.heappush(self._stamp_heaps.setdefault(topic, []), t)
         heapq.heappush(self._heap, (t, self._seq, rec))
         self._seq += 1
         self._newest_ns = t if self._newest_ns is None else max(self._newest_ns, t)
@@ -260,15 +272,20 @@ class TimeOrderBuffer:
             self.damage.report.warn(f"time jump of {(t - prev) * 1e-9:.3f} s on {topic} "
                                     f"(from {prev} ns to {t} ns)")
 
+    def _forget_before(self, t: int) -> None:
+        """Stamps below the release point can no longer be accepted anyway: stop tracking them."""
+        for topic, h in self._stamp_heaps.items():
+            seen = self._stamps[topic]
+            while h and h[0] < t:
+                seen.discard(heapq.heappop(h))
+
     def _release(self, upto_ns: int | None) -> list[Record]:
         out: list[Record] = []
         heap = self._heap
         while heap and (upto_ns is None or heap[0][0] <= upto_ns or len(heap) > self.max_records):
             t, _, rec = heapq.heappop(heap)
             if self._released_ns is None or t > self._released_ns:
-                # stamps below the new release point can no longer be accepted anyway
-                for s in self._stamps.values():
-                    s.difference_update([x for x in s if x < t])
+                self._forget_before(t)
             self._released_ns = t
             out.append(rec)
         return out
@@ -360,6 +377,102 @@ class RecordPipeline:
 
 
 # ------------------------------------------------------------------------------------------
+# Fast deserialisation of Livox CustomMsg (NumPy views instead of one object per point)
+# ------------------------------------------------------------------------------------------
+
+# One CustomPoint as serialised: ROS1 packs it in 19 bytes; CDR aligns each point's u32 to 4 bytes,
+# so consecutive points are 20 bytes apart (the last one may lack its padding byte).
+_LIVOX_FIELDS = [("offset_time", "<u4"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("reflectivity", "u1"),
+                 ("tag", "u1"), ("line", "u1")]
+LIVOX_ROS1_DTYPE = np.dtype(_LIVOX_FIELDS)
+LIVOX_CDR_DTYPE = np.dtype({"names": [n for n, _ in _LIVOX_FIELDS], "formats": [f for _, f in _LIVOX_FIELDS],
+                            "offsets": [0, 4, 8, 12, 16, 17, 18], "itemsize": 20})
+_LIVOX_TYPES = ("livox_ros_driver/msg/CustomMsg", "livox_ros_driver2/msg/CustomMsg")
+_layout_cache: dict[tuple[str, str], bool] = {}
+
+
+def fast_deserializer(msgtype: str, encoding: str, msgdef_text: str) -> Callable[[bytes], Any] | None:
+    """A NumPy deserialiser for Livox CustomMsg ("ros1" or "cdr" encoding) when the stored message
+    definition has exactly the public layout; None otherwise (use the generic deserialiser).
+
+    The generic ones build one Python object per point (~0.1 s for a 24 000-point Avia scan); this
+    one returns an attribute object whose `points` is a structured array (a view of the bytes),
+    which `messages.decode_message` accepts as it is.
+    """
+    if msgtype not in _LIVOX_TYPES or encoding not in ("ros1", "cdr"):
+        return None
+    key = (msgtype, msgdef_text)
+    if key not in _layout_cache:
+        _layout_cache[key] = _livox_layout_matches(msgtype, msgdef_text)
+    if not _layout_cache[key]:
+        return None
+    return _livox_ros1 if encoding == "ros1" else _livox_cdr
+
+
+def _livox_layout_matches(msgtype: str, text: str) -> bool:
+    from rosbags.typesys import get_types_from_msg  # noqa: PLC0415
+
+    from ..schemas import livox_types  # noqa: PLC0415
+
+    ref = livox_types()
+    point = msgtype.replace("CustomMsg", "CustomPoint")
+    try:
+        got = get_types_from_msg(text, msgtype)
+    except Exception:  # noqa: BLE001 - an unparsable definition: let the generic path report it
+        return False
+    return got.get(msgtype) == ref[msgtype] and got.get(point) == ref[point]
+
+
+def _ns(**kw):
+    from types import SimpleNamespace  # noqa: PLC0415
+
+    return SimpleNamespace(**kw)
+
+
+def _livox_ros1(data: bytes) -> Any:
+    """ROS1: Header (seq u32, stamp u32 sec + u32 nsec, frame_id), timebase u64, point_num u32,
+    lidar_id u8, rsvd u8[3], points (u32 count + count x 19 bytes)."""
+    buf = memoryview(data)
+    seq, sec, nsec, flen = struct.unpack_from("<IIII", buf, 0)
+    p = 16 + flen
+    timebase, point_num, lidar_id = struct.unpack_from("<QIB", buf, p)
+    p += 8 + 4 + 1 + 3
+    (n,) = struct.unpack_from("<I", buf, p)
+    p += 4
+    if p + n * LIVOX_ROS1_DTYPE.itemsize != len(buf):
+        raise ValueError(f"CustomMsg of {len(buf)} bytes cannot hold {n} points after a {p}-byte head")
+    pts = np.frombuffer(buf, LIVOX_ROS1_DTYPE, count=n, offset=p)
+    header = _ns(seq=seq, stamp=_ns(sec=sec, nanosec=nsec), frame_id=bytes(buf[16:16 + flen]).decode(errors="replace"))
+    return _ns(header=header, timebase=timebase, point_num=point_num, lidar_id=lidar_id, points=pts)
+
+
+def _livox_cdr(data: bytes) -> Any:
+    """CDR (little endian): 4-byte encapsulation, then Header (i32 sec, u32 nanosec, string),
+    timebase u64 (8-aligned), point_num u32, lidar_id u8, rsvd u8[3], points (u32 count, points
+    20 bytes apart). Alignment is relative to the byte after the encapsulation header."""
+    buf = memoryview(data)
+    if len(buf) < 4 or bytes(buf[:2]) != b"\x00\x01":
+        raise ValueError("not little-endian CDR")
+    body = buf[4:]
+    sec, nsec, slen = struct.unpack_from("<iII", body, 0)
+    p = 12 + slen
+    p += -p % 8
+    timebase, point_num, lidar_id = struct.unpack_from("<QIB", body, p)
+    p += 8 + 4 + 1 + 3
+    p += -p % 4
+    (n,) = struct.unpack_from("<I", body, p)
+    p += 4
+    rest = len(body) - p
+    if n and not (n * 20 - 1 <= rest <= n * 20 + 3) or (not n and rest > 3):
+        raise ValueError(f"CustomMsg of {len(buf)} bytes cannot hold {n} points after a {p}-byte head")
+    raw = bytes(body[p:p + n * 20]).ljust(n * 20, b"\x00")
+    pts = np.frombuffer(raw, LIVOX_CDR_DTYPE, count=n)
+    frame = bytes(body[12:12 + max(slen - 1, 0)]).decode(errors="replace")
+    header = _ns(stamp=_ns(sec=sec, nanosec=nsec), frame_id=frame)
+    return _ns(header=header, timebase=timebase, point_num=point_num, lidar_id=lidar_id, points=pts)
+
+
+# ------------------------------------------------------------------------------------------
 # Calibration values stored as strings
 # ------------------------------------------------------------------------------------------
 
@@ -443,6 +556,11 @@ class ContainerSource:
         self._stats: list[TopicStats] | None = None
         self._selected: dict[str, str] | None = None
         self._calibration: dict | None = None
+
+    def _check_overrides(self) -> None:
+        """Called by subclasses once they can list topics: a bad topic override fails at open."""
+        if self._overrides or any(getattr(self.io_config, k) for k in _ROLE_TO_CONFIG.values()):
+            self.selected_topics()
 
     # -- Source protocol -------------------------------------------------------------------
     def topics(self) -> list[TopicInfo]:

@@ -21,6 +21,7 @@ one file after another. `metadata.yaml` custom_data "calibration" (JSON/YAML) is
 from __future__ import annotations
 
 import bz2
+import dataclasses
 import logging
 import re
 import struct
@@ -33,7 +34,7 @@ import yaml
 from ...errors import DatasetError
 from . import base
 from .base import DamageReport
-from .common import (ContainerSource, RawMessage, TopicStats, merge_dicts, normalize_type, parse_calibration_values,
+from .common import (ContainerSource, RawMessage, TopicStats, fast_deserializer, merge_dicts, normalize_type,
                      parse_value)
 
 log = logging.getLogger(__name__)
@@ -186,8 +187,14 @@ class Ros1Scanner:
             if dlen > self.max_record_bytes:
                 return self._resync(f, pos, f"chunk of {dlen} bytes over io.max_message_bytes")
             yield from self._chunk(h, f.read(dlen), pos)
-        elif op in (_OP_INDEX, _OP_CHUNK_INFO):
+        elif op == _OP_CHUNK_INFO:  # only in the index section at the end of a finished bag
             self.index_reached = True
+        elif op == _OP_BAGHEADER:
+            try:
+                # a finished bag without any chunk is complete without a chunk info record
+                self.index_reached = _u32(h, "chunk_count") == 0 and struct.unpack("<Q", h["index_pos"])[0] != 0
+            except (ValueError, KeyError, struct.error):
+                pass
         elif op in (_OP_CONN, _OP_MSG):
             if dlen > self.max_record_bytes:
                 return self._resync(f, pos, f"record of {dlen} bytes over io.max_message_bytes")
@@ -290,7 +297,7 @@ class Ros1Scanner:
         if dpos > self.size:
             return pos + 1
         f.seek(dpos)
-        data = f.read()
+        data = f.read(self.max_record_bytes)
         comp = h.get("compression", b"none").decode(errors="replace")
         try:
             raw, used = _decompress_partial(comp, data)
@@ -456,6 +463,7 @@ class _Ros1Types:
 
         self.store = get_typestore(Stores.EMPTY)
         self._failed: dict[str, str] = {}
+        self._fast: dict[int, Callable | bool] = {}
 
     def add(self, conn: Ros1Connection) -> str | None:
         """Register the connection's types; returns an error text when impossible."""
@@ -481,9 +489,12 @@ class _Ros1Types:
             return self._failed[conn.msgtype]
         return None
 
-    def deserializer(self, msgtype: str, data) -> Callable[[], Any]:
-        store = self.store
-        return lambda: store.deserialize_ros1(bytes(data) if isinstance(data, memoryview) else data, msgtype)
+    def deserializer(self, conn: Ros1Connection, data) -> Callable[[], Any]:
+        raw = bytes(data) if isinstance(data, memoryview) else data
+        fast = self._fast.get(conn.id)
+        if fast is None:
+            fast = self._fast[conn.id] = fast_deserializer(conn.msgtype, "ros1", conn.msgdef) or False
+        return _deser(fast or None, self.store.deserialize_ros1, raw, conn.msgtype)
 
 
 # ------------------------------------------------------------------------------------------
@@ -505,6 +516,7 @@ class Ros1BagSource(ContainerSource):
         self.index_error: str | None = None
         self._index = self._read_index()
         self.scan_report: DamageReport | None = None
+        self._check_overrides()
 
     def _read_index(self):
         """(connections, per-connection (count, first, last), chunk infos) from rosbags, or None."""
@@ -578,11 +590,13 @@ class Ros1BagSource(ContainerSource):
                 conns = [c for c in reader.connections if c.topic in topics]
                 if not conns:
                     return
+                fast = {c.id: fast_deserializer(c.msgtype, "ros1", c.msgdef.data) for c in conns}
                 for conn, t, raw in reader.messages(connections=conns):
                     if t != t_last:
                         t_last, at_last = t, set()
                     at_last.add((conn.id, len(raw)))
-                    yield RawMessage(conn.topic, conn.msgtype, t, _ros1_deser(store, raw, conn.msgtype))
+                    yield RawMessage(conn.topic, conn.msgtype, t, _deser(fast[conn.id], store.deserialize_ros1,
+                                                                         raw, conn.msgtype))
             return
         except Exception as exc:  # noqa: BLE001 - a damaged chunk behind a healthy index
             self.report.error(f"{self.path.name}: reading through the index failed after log time {t_last} ns "
@@ -625,17 +639,45 @@ class Ros1BagSource(ContainerSource):
             if not usable.get(rec.conn):
                 self.report.skip("undecodable")
                 continue
-            yield RawMessage(conn.topic, conn.msgtype, rec.time_ns, types.deserializer(conn.msgtype, rec.data),
+            yield RawMessage(conn.topic, conn.msgtype, rec.time_ns, types.deserializer(conn, rec.data),
                              offset=rec.offset)
 
 
-def _ros1_deser(store, raw, msgtype: str) -> Callable[[], Any]:
-    return lambda: store.deserialize_ros1(raw, msgtype)
+def _deser(fast: Callable | None, generic: Callable, raw, msgtype: str) -> Callable[[], Any]:
+    if fast is not None:
+        return lambda: fast(raw)
+    return lambda: generic(raw, msgtype)
 
 
 # ------------------------------------------------------------------------------------------
 # ROS2 bags
 # ------------------------------------------------------------------------------------------
+
+def _sqlite_stats(files: list[Path]) -> list[TopicStats] | None:
+    """Counts and log-time spans per topic straight from the sqlite3 files (no message read)."""
+    import sqlite3  # noqa: PLC0415
+
+    by_topic: dict[str, TopicStats] = {}
+    try:
+        for f in files:
+            db = sqlite3.connect(f"file:{f}?mode=ro", uri=True)
+            try:
+                for name, typ in db.execute("SELECT name, type FROM topics"):
+                    by_topic.setdefault(name, TopicStats(name, normalize_type(typ)))
+                rows = db.execute("SELECT t.name, COUNT(*), MIN(m.timestamp), MAX(m.timestamp) FROM messages m "
+                                  "JOIN topics t ON m.topic_id = t.id GROUP BY t.id").fetchall()
+            finally:
+                db.close()
+            for name, n, lo, hi in rows:
+                st = by_topic[name]
+                st.add(int(lo), 0)
+                st.add(int(hi), 0)
+                st.count += int(n)
+    except (sqlite3.Error, KeyError) as exc:
+        log.info("sqlite3 statistics unavailable (%s); counting through rosbags", exc)
+        return None
+    return list(by_topic.values())
+
 
 def _ros2_metadata(folder: Path) -> dict:
     meta_path = folder / "metadata.yaml"
@@ -672,7 +714,10 @@ class Ros2BagSource(ContainerSource):
         if self.storage == "mcap" and not comp:
             from .mcap_source import McapSource  # noqa: PLC0415
 
-            self._mcap_parts = [McapSource(p, io_config=self.io_config) for p in self.files]
+            part_cfg = dataclasses.replace(self.io_config, imu_topic="", lidar_topic="", camera_topic="",
+                                           ground_truth_topic="")  # topics are chosen over the whole bag
+            self._mcap_parts = [McapSource(p, io_config=part_cfg) for p in self.files]
+        self._check_overrides()
 
     def _scan_stats(self) -> list[TopicStats]:
         if self._mcap_parts is not None:
@@ -686,6 +731,10 @@ class Ros2BagSource(ContainerSource):
                         have.count += st.count
                 self._merge_part_report(part)
             return list(by_topic.values())
+        if self.storage == "sqlite3" and not self.info.get("compression_format"):
+            stats = _sqlite_stats(self.files)
+            if stats is not None:
+                return stats
         return self._anyreader_stats()
 
     def _merge_part_report(self, part) -> None:
@@ -731,9 +780,12 @@ class Ros2BagSource(ContainerSource):
                 conns = [c for c in reader.connections if c.topic in topics]
                 if not conns:
                     return
+                fast = {c.id: fast_deserializer(normalize_type(c.msgtype), "cdr", c.msgdef.data)
+                        if c.msgdef.format.name == "MSG" else None for c in conns}
                 for conn, t, raw in reader.messages(connections=conns):
                     t_last = t
-                    yield RawMessage(conn.topic, normalize_type(conn.msgtype), t, _cdr_deser(store, raw, conn.msgtype))
+                    yield RawMessage(conn.topic, normalize_type(conn.msgtype), t,
+                                     _deser(fast[conn.id], store.deserialize_cdr, raw, conn.msgtype))
         except Exception as exc:  # noqa: BLE001 - a damaged database: keep what was read
             self.report.truncated = True
             self.report.error(f"{self.path.name}: reading stopped after log time {t_last} ns "
@@ -754,10 +806,6 @@ class Ros2BagSource(ContainerSource):
         return cal
 
 
-def _cdr_deser(store, raw, msgtype: str) -> Callable[[], Any]:
-    return lambda: store.deserialize_cdr(raw, msgtype)
-
-
 # ------------------------------------------------------------------------------------------
 # Registry
 # ------------------------------------------------------------------------------------------
@@ -773,8 +821,16 @@ def probe_ros1(path: Path) -> bool:
         return False
 
 
-def probe_ros2(path: Path) -> bool:
+def _ros2_folder(path: Path) -> Path:
+    """A ROS2 bag is its folder; a .db3 file inside one stands for the folder."""
     p = Path(path)
+    if p.is_file() and p.suffix == ".db3" and (p.parent / "metadata.yaml").is_file():
+        return p.parent
+    return p
+
+
+def probe_ros2(path: Path) -> bool:
+    p = _ros2_folder(Path(path))
     if not p.is_dir() or not (p / "metadata.yaml").is_file():
         return False
     try:
@@ -789,7 +845,7 @@ def open_ros1(path: str | Path, **options) -> Ros1BagSource:
 
 
 def open_ros2(path: str | Path, **options) -> Ros2BagSource:
-    return Ros2BagSource(path, **options)
+    return Ros2BagSource(_ros2_folder(Path(path)), **options)
 
 
 def register_source() -> None:

@@ -1,0 +1,136 @@
+"""Benchmark the simulator's ray caster: camera frames and LiDAR scans along a world's path.
+
+Prints a markdown table (median / p95 ms per call) and the real-time factor of the default sensor
+set (20 Hz 640x512 camera + 10 Hz LiDAR) on the chosen backend:
+
+    python3 benchmarks/bench_sim_raycast.py                      # CPU, all cores, building world
+    python3 benchmarks/bench_sim_raycast.py --threads 2 --world tunnel
+    python3 benchmarks/bench_sim_raycast.py --arch cuda
+
+Poses are spread along the world's waypoints (camera looking along the path); the LiDAR pose
+moves along the path at 1.3 m/s with per-point pose evaluation, as in the simulator.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def _frame(wp: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Camera pose at waypoint k looking along the path (z_C forward, y_C down)."""
+    fwd = wp[min(k + 1, len(wp) - 1)] - wp[max(k - 1, 0)]
+    z = fwd / np.linalg.norm(fwd)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1), wp[k]
+
+
+def _lidar_pose_fn(wp: np.ndarray, speed_m_s: float = 1.3):
+    seg = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+
+    def pose_fn(times_s: np.ndarray):
+        si = np.clip(np.asarray(times_s) * speed_m_s, 0.0, s[-1] - 1e-6)
+        p = np.stack([np.interp(si, s, wp[:, k]) for k in range(3)], axis=1)
+        j = np.clip(np.searchsorted(s, si) - 1, 0, len(seg) - 1)
+        d = wp[j + 1] - wp[j]
+        yaw = np.arctan2(d[:, 1], d[:, 0])
+        c, sn = np.cos(yaw), np.sin(yaw)
+        R = np.zeros((len(si), 3, 3))
+        R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -sn, sn, c, 1.0
+        return R, p
+
+    return pose_fn, s[-1] / speed_m_s
+
+
+def _stats(ms: list[float]) -> str:
+    a = np.asarray(ms)
+    return f"{np.median(a):8.2f} | {np.percentile(a, 95):8.2f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--threads", type=int, default=0, help="CPU threads (0 = all)")
+    ap.add_argument("--world", default="building")
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--scans", type=int, default=40)
+    ap.add_argument("--lidar", default="avia", help="avia | velodyne32 | ouster64 | all")
+    ap.add_argument("--cell", type=float, default=0.0, help="grid cell size in metres (0 = default)")
+    args = ap.parse_args()
+
+    from r2live_ti import runtime
+    from r2live_ti.sim.camera import CameraModel
+    from r2live_ti.sim.lidar import LIDAR_MODELS, lidar_spec, simulate_scan
+    from r2live_ti.sim.raycast import RayCaster, cast_reference
+    from r2live_ti.sim.world import build_world
+
+    used = runtime.init(args.arch, cpu_max_num_threads=args.threads or None)
+    world = build_world(args.world, 0)
+    t = time.perf_counter()
+    rc = RayCaster(world, cell_m=args.cell) if args.cell > 0 else RayCaster(world)
+    build_ms = (time.perf_counter() - t) * 1e3
+    cam = CameraModel()
+    rng = np.random.default_rng(0)
+    wp = world.waypoints
+    ks = np.linspace(0, len(wp) - 2, args.frames).astype(int)
+    rows = []
+
+    # 1. camera: first call (compile + ray table), then timed frames
+    t = time.perf_counter()
+    cam.render(rc, *_frame(wp, 0), rng)
+    first_ms = (time.perf_counter() - t) * 1e3
+    for enc in ("mono8", "bgr8"):
+        cam.render(rc, *_frame(wp, 0), rng, encoding=enc)
+        ms = []
+        for k in ks:
+            R, p = _frame(wp, int(k))
+            t = time.perf_counter()
+            cam.render(rc, R, p, rng, encoding=enc)
+            ms.append((time.perf_counter() - t) * 1e3)
+        rows.append((f"camera {cam.width}x{cam.height} {enc}", ms))
+
+    # 2. LiDAR scans with per-point poses along the path
+    pose_fn, duration_s = _lidar_pose_fn(wp)
+    models = LIDAR_MODELS if args.lidar == "all" else (args.lidar,)
+    for model in models:
+        spec = lidar_spec(model)
+        simulate_scan(rc, pose_fn, 0.0, rng, spec)
+        ms, npts = [], []
+        for t0 in np.linspace(0.0, duration_s - 0.2, args.scans):
+            t = time.perf_counter()
+            scan = simulate_scan(rc, pose_fn, float(t0), rng, spec)
+            ms.append((time.perf_counter() - t) * 1e3)
+            npts.append(scan.points_L.shape[0])
+        rows.append((f"lidar {model} ({spec.points_per_scan} beams, ~{int(np.median(npts))} returns)", ms))
+        times = np.linspace(0.0, 0.1, spec.points_per_scan)
+        t = time.perf_counter()
+        pose_fn(times)
+        rows.append((f"  of which pose_fn ({spec.points_per_scan} poses)", [(time.perf_counter() - t) * 1e3]))
+
+    # 3. parity spot check on a few hundred rays
+    o = wp[rng.integers(len(wp), size=400)]
+    d = rng.normal(size=(400, 3))
+    h, r = rc.cast(o, d), cast_reference(world, o, d)
+    parity = np.mean((h.surface_id == r.surface_id) & np.isclose(np.nan_to_num(h.t_m, posinf=0),
+                                                                 np.nan_to_num(r.t_m, posinf=0), atol=1e-9))
+
+    print(f"\n### Ray caster: world `{args.world}` ({world.num_surfaces} quads, grid {rc.grid.dims} x "
+          f"{rc.grid.cell_m.tolist()} m, built in {build_ms:.0f} ms), backend {used}, "
+          f"threads {args.threads or 'all'}\n")
+    print("| stage | median ms | p95 ms |\n|---|---:|---:|")
+    print(f"| camera first call (compile + ray table) | {first_ms:8.0f} | - |")
+    for name, ms in rows:
+        print(f"| {name} | {_stats(ms)} |")
+    cam_ms = np.median(rows[0][1])
+    lid_ms = np.median(rows[2][1])
+    per_s = 20 * cam_ms + 10 * lid_ms
+    print(f"\nDefault sensor set (20 Hz mono camera + 10 Hz {models[0]}): {per_s:.0f} ms of compute per "
+          f"simulated second -> real-time factor {1000.0 / per_s:.2f}x (medians). Parity spot check: "
+          f"{parity * 100:.1f} % of 400 rays identical to the NumPy reference.")
+
+
+if __name__ == "__main__":
+    main()

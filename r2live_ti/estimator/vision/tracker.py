@@ -1,0 +1,349 @@
+"""Visual front end: grid corners, pyramidal KLT with a forward-backward check, RANSAC, keyframes.
+
+R2LIVE Section IV-H: corners are tracked by KLT optical flow across frames; tracks seen by the
+keyframes of the sliding window feed the camera update and new tracks get triangulated
+(landmarks.py). One call of `FeatureTracker.track(stamp_s, gray)` per image:
+
+1. KLT: the previous frame's features are tracked into this image (cv2.calcOpticalFlowPyrLK,
+   optionally started from a rotation-compensated prediction) and back again; a track survives
+   when both passes converge, the forward-backward error is <= fb_max_err_px and it stays inside
+   the image.
+2. RANSAC: an essential matrix is fitted to the surviving pairs in undistorted normalised
+   coordinates (threshold ransac_threshold_px / focal); outliers are dropped.
+3. Spacing: tracks closer than min_feature_dist_px to a longer track are dropped.
+4. Detection: when fewer than max_features remain, new corners (Shi-Tomasi or FAST) are detected
+   cell by cell on a grid_cols x grid_rows grid, each cell filled up to its share of the budget,
+   away from existing features. New tracks get the next integer ids (never reused).
+5. Keyframe: the frame is a keyframe when it is the first, when the mean parallax of the tracks
+   shared with the last keyframe reaches keyframe_parallax_px, or when fewer than
+   keyframe_min_tracked_ratio of the last keyframe's features are still tracked.
+
+Everything is deterministic (OpenCV's RANSAC uses a fixed seed; ties are broken by position).
+Stage times in ms are returned with every frame.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ...config import CameraConfig
+from ...errors import CalibrationError, DatasetError
+from .camera_model import CameraModel
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FeatureTracker", "TrackFrame", "to_gray", "klt_match"]
+
+_BORDER_PX = 1.0
+_FLAT_CELL_STD = 2.0        # grey levels: cells flatter than this get no corners (sensor noise only)
+_RANSAC_CONFIDENCE = 0.999
+_MIN_RANSAC_POINTS = 8
+
+
+def to_gray(image: np.ndarray, encoding: str = "mono8") -> np.ndarray:
+    """uint8 (H, W) grey image from a mono8 / bgr8 / rgb8 array (as in types.CameraFrame)."""
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        raise DatasetError(f"image must be uint8, got {img.dtype}; convert or rescale it before tracking")
+    if img.ndim == 2:
+        return img
+    if img.ndim == 3 and img.shape[2] == 3:
+        return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY if encoding == "rgb8" else cv2.COLOR_BGR2GRAY)
+    raise DatasetError(f"image must be (H, W) or (H, W, 3), got shape {img.shape}")
+
+
+@dataclass(frozen=True)
+class TrackFrame:
+    """Features of one image. Arrays are aligned (N rows); `ids` are stable across frames.
+
+    px: distorted pixel coordinates (N, 2); xy: undistorted normalised coordinates (N, 2);
+    velocity: d xy / dt (N, 2) in 1/s against the previous frame (0 for new tracks);
+    track_len: frames in which the track was seen, this one included; is_new: detected here.
+    parallax_px: mean parallax of the tracks shared with the last keyframe (px, before this
+    frame's keyframe decision). timings_ms: detect, klt, ransac, total.
+    """
+
+    stamp_s: float
+    frame_index: int
+    ids: np.ndarray
+    px: np.ndarray
+    xy: np.ndarray
+    velocity: np.ndarray
+    track_len: np.ndarray
+    is_new: np.ndarray
+    is_keyframe: bool
+    parallax_px: float
+    counts: dict = field(default_factory=dict)
+    timings_ms: dict = field(default_factory=dict)
+
+    @property
+    def new_ids(self) -> np.ndarray:
+        return self.ids[self.is_new]
+
+    def __len__(self) -> int:
+        return int(self.ids.size)
+
+
+class FeatureTracker:
+    """KLT feature tracker for one camera (see the module docstring for the steps).
+
+    `config` is config.CameraConfig; `mask` (uint8, image size, 0 = never detect there) excludes
+    parts of the image; `clahe` equalises contrast before tracking (helps dark scenes)."""
+
+    def __init__(self, camera: CameraModel, config: CameraConfig | None = None, *,
+                 mask: np.ndarray | None = None, clahe: bool = False):
+        self.camera = camera
+        self.cfg = config or CameraConfig()
+        if mask is not None and np.asarray(mask).shape != (camera.height, camera.width):
+            raise CalibrationError(f"tracker mask shape {np.asarray(mask).shape} != image size "
+                                   f"{(camera.height, camera.width)}")
+        self._static_mask = None if mask is None else np.where(np.asarray(mask) > 0, 255, 0).astype(np.uint8)
+        self._clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)) if clahe else None
+        self._fast = cv2.FastFeatureDetector_create(int(self.cfg.fast_threshold), True)
+        win = int(self.cfg.klt_window_px)
+        self._lk = dict(winSize=(win, win), maxLevel=int(self.cfg.klt_levels),
+                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all tracks (ids keep increasing so they are never reused)."""
+        self._prev_img: np.ndarray | None = None
+        self._prev_stamp = 0.0
+        self._ids = np.zeros(0, np.int64)
+        self._px = np.zeros((0, 2))
+        self._xy = np.zeros((0, 2))
+        self._len = np.zeros(0, np.int32)
+        self._kf_xy: dict[int, np.ndarray] = {}
+        self._kf_count = 0
+        self._frame_index = -1
+        if not hasattr(self, "_next_id"):
+            self._next_id = 0
+
+    # ------------------------------------------------------------------------------------
+    def track(self, stamp_s: float, gray: np.ndarray, R_prev_cur: np.ndarray | None = None) -> TrackFrame:
+        """Track features into `gray` (uint8 (H, W) at the camera's size) taken at `stamp_s` (s).
+
+        R_prev_cur (optional, 3x3): rotation of this camera frame in the previous camera frame
+        (e.g. from gyro integration); KLT then starts from the rotation-compensated positions."""
+        t0 = time.perf_counter()
+        img = self._check_image(gray)
+        self._frame_index += 1
+        counts = {"previous": int(self._ids.size)}
+        # 1. KLT forward-backward
+        t_klt = time.perf_counter()
+        keep, px = self._klt(img, R_prev_cur, counts)
+        ids, length = self._ids[keep], self._len[keep] + 1
+        prev_xy = self._xy[keep]
+        xy = self.camera.pixel_to_normalized(px) if len(px) else np.zeros((0, 2))
+        t_ransac = time.perf_counter()
+        # 2. RANSAC on the essential matrix
+        inl = self._ransac(prev_xy, xy)
+        counts["lost_ransac"] = int((~inl).sum())
+        ids, length, px, xy, prev_xy = ids[inl], length[inl], px[inl], xy[inl], prev_xy[inl]
+        # 3. spacing (longer tracks win)
+        t_det = time.perf_counter()
+        sp = self._spacing(px, length, ids)
+        counts["lost_spacing"] = int(len(ids) - sp.size)
+        ids, length, px, xy, prev_xy = ids[sp], length[sp], px[sp], xy[sp], prev_xy[sp]
+        counts["tracked"] = int(ids.size)
+        dt = stamp_s - self._prev_stamp
+        vel = (xy - prev_xy) / dt if dt > 0 else np.zeros_like(xy)
+        # 4. detection
+        new_px = self._detect(img, px)
+        t_end = time.perf_counter()
+        frame = self._assemble(stamp_s, ids, px, xy, vel, length, new_px, counts)
+        self._prev_img, self._prev_stamp = img, float(stamp_s)
+        timings = {"klt": (t_ransac - t_klt) * 1e3, "ransac": (t_det - t_ransac) * 1e3,
+                   "detect": (t_end - t_det) * 1e3, "total": (time.perf_counter() - t0) * 1e3}
+        object.__setattr__(frame, "timings_ms", timings)
+        return frame
+
+    def _check_image(self, gray: np.ndarray) -> np.ndarray:
+        img = to_gray(gray)
+        if img.shape != (self.camera.height, self.camera.width):
+            raise CalibrationError(f"image size {img.shape[1]}x{img.shape[0]} differs from the camera calibration "
+                                   f"{self.camera.width}x{self.camera.height}; use CameraModel.scaled/cropped to match")
+        img = np.ascontiguousarray(img)
+        return self._clahe.apply(img) if self._clahe is not None else img
+
+    # 1. ---------------------------------------------------------------------------------------
+    def _klt(self, img: np.ndarray, R_prev_cur, counts: dict) -> tuple[np.ndarray, np.ndarray]:
+        n = self._ids.size
+        if self._prev_img is None or n == 0:
+            counts.update(lost_klt=0, lost_fb=0)
+            return np.zeros(n, bool), np.zeros((0, 2))
+        p0 = self._px.astype(np.float32).reshape(-1, 1, 2)
+        flags, init = 0, None
+        if R_prev_cur is not None:
+            init = self._predict(np.asarray(R_prev_cur, np.float64)).astype(np.float32).reshape(-1, 1, 2)
+            flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev_img, img, p0, init, flags=flags, **self._lk)
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._prev_img, p1, p0.copy(),
+                                               flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self._lk)
+        p1, p0b = p1.reshape(-1, 2).astype(np.float64), p0b.reshape(-1, 2).astype(np.float64)
+        ok_klt = (st1.ravel() == 1) & np.isfinite(p1).all(axis=1)
+        fb = np.linalg.norm(p0b - self._px, axis=1)
+        ok_fb = ok_klt & (st2.ravel() == 1) & (fb <= self.cfg.fb_max_err_px)
+        keep = ok_fb & self.camera.in_image(p1, _BORDER_PX)
+        counts.update(lost_klt=int((~ok_klt).sum()), lost_fb=int((ok_klt & ~ok_fb).sum()),
+                      lost_border=int((ok_fb & ~keep).sum()))
+        return keep, p1[keep]
+
+    def _predict(self, R_prev_cur: np.ndarray) -> np.ndarray:
+        """Pixels of the previous features after the rotation only (infinite-depth prediction)."""
+        rays = np.concatenate([self._xy, np.ones((len(self._xy), 1))], axis=1) @ R_prev_cur   # R^T r
+        px = self.camera.project(rays)
+        bad = ~np.isfinite(px).all(axis=1)
+        px[bad] = self._px[bad]
+        return px
+
+    # 2. ---------------------------------------------------------------------------------------
+    def _ransac(self, xy0: np.ndarray, xy1: np.ndarray) -> np.ndarray:
+        n = len(xy0)
+        if n < _MIN_RANSAC_POINTS or self.cfg.ransac_threshold_px <= 0:
+            return np.ones(n, bool)
+        thr = self.cfg.ransac_threshold_px / self.camera.focal_px
+        E, mask = cv2.findEssentialMat(xy0, xy1, np.eye(3), method=cv2.RANSAC,
+                                       prob=_RANSAC_CONFIDENCE, threshold=thr)
+        if E is None or mask is None:
+            return np.ones(n, bool)
+        return mask.ravel().astype(bool)
+
+    # 3. ---------------------------------------------------------------------------------------
+    def _spacing(self, px: np.ndarray, length: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """Indices of tracks kept so no two are closer than min_feature_dist_px (longest first)."""
+        if len(px) < 2:
+            return np.arange(len(px))
+        order = np.lexsort((ids, -length))                 # longest first, older id on ties
+        r = self.cfg.min_feature_dist_px
+        kept: list[int] = []
+        kept_px = np.zeros((0, 2))
+        for i in order:
+            if kept and np.min(np.sum((kept_px - px[i]) ** 2, axis=1)) < r * r:
+                continue
+            kept.append(int(i))
+            kept_px = np.vstack([kept_px, px[i]])
+        return np.sort(np.asarray(kept, np.int64))
+
+    # 4. ---------------------------------------------------------------------------------------
+    def _detect(self, img: np.ndarray, px: np.ndarray) -> np.ndarray:
+        budget = int(self.cfg.max_features) - len(px)
+        if budget <= 0:
+            return np.zeros((0, 2))
+        mask = self._static_mask.copy() if self._static_mask is not None else np.full(img.shape, 255, np.uint8)
+        r = max(1, int(round(self.cfg.min_feature_dist_px)))
+        for u, v in np.round(px).astype(int):
+            cv2.circle(mask, (int(u), int(v)), r, 0, -1)
+        cols, rows = int(self.cfg.grid_cols), int(self.cfg.grid_rows)
+        H, W = img.shape
+        cells = [(i * H // rows, (i + 1) * H // rows, j * W // cols, (j + 1) * W // cols)
+                 for i in range(rows) for j in range(cols)]
+        quota = math.ceil(self.cfg.max_features / len(cells))
+        have = np.zeros(len(cells), int)
+        if len(px):
+            ci = np.minimum((px[:, 1] * rows / H).astype(int), rows - 1) * cols + \
+                np.minimum((px[:, 0] * cols / W).astype(int), cols - 1)
+            have = np.bincount(ci, minlength=len(cells))
+        out = []
+        for c, (y0, y1, x0, x1) in enumerate(cells):
+            want = min(quota - int(have[c]), budget - sum(len(o) for o in out))
+            if want <= 0:
+                continue
+            pts = self._detect_cell(img[y0:y1, x0:x1], mask[y0:y1, x0:x1], want)
+            if len(pts):
+                pts = pts + np.array([x0, y0], np.float64)
+                for u, v in np.round(pts).astype(int):
+                    cv2.circle(mask, (int(u), int(v)), r, 0, -1)
+                out.append(pts)
+        return np.concatenate(out) if out else np.zeros((0, 2))
+
+    def _detect_cell(self, roi: np.ndarray, mask: np.ndarray, want: int) -> np.ndarray:
+        if not mask.any() or float(roi.std()) < _FLAT_CELL_STD:
+            return np.zeros((0, 2))
+        if self.cfg.detector == "fast":
+            kps = self._fast.detect(roi, mask)
+            if not kps:
+                return np.zeros((0, 2))
+            pts = np.array([k.pt for k in kps], np.float64)
+            resp = np.array([k.response for k in kps])
+            order = np.lexsort((pts[:, 0], pts[:, 1], -resp))
+            return _greedy_min_dist(pts[order], self.cfg.min_feature_dist_px, want)
+        c = cv2.goodFeaturesToTrack(roi, maxCorners=want, qualityLevel=float(self.cfg.gftt_quality),
+                                    minDistance=float(self.cfg.min_feature_dist_px), mask=mask, blockSize=3)
+        return np.zeros((0, 2)) if c is None else c.reshape(-1, 2).astype(np.float64)
+
+    # 5. ---------------------------------------------------------------------------------------
+    def _assemble(self, stamp_s, ids, px, xy, vel, length, new_px, counts) -> TrackFrame:
+        n_new = len(new_px)
+        new_ids = np.arange(self._next_id, self._next_id + n_new, dtype=np.int64)
+        self._next_id += n_new
+        new_xy = self.camera.pixel_to_normalized(new_px) if n_new else np.zeros((0, 2))
+        self._ids = np.concatenate([ids, new_ids])
+        self._px = np.concatenate([px, new_px])
+        self._xy = np.concatenate([xy, new_xy])
+        self._len = np.concatenate([length, np.ones(n_new, np.int32)]).astype(np.int32)
+        is_new = np.concatenate([np.zeros(len(ids), bool), np.ones(n_new, bool)])
+        velocity = np.concatenate([vel, np.zeros((n_new, 2))])
+        counts["new"] = n_new
+        is_kf, parallax = self._keyframe(ids, xy)
+        if is_kf:
+            self._kf_xy = {int(i): p for i, p in zip(self._ids, self._xy)}
+            self._kf_count = len(self._ids)
+        return TrackFrame(float(stamp_s), self._frame_index, self._ids.copy(), self._px.copy(), self._xy.copy(),
+                          velocity, self._len.copy(), is_new, is_kf, parallax, counts)
+
+    def _keyframe(self, ids: np.ndarray, xy: np.ndarray) -> tuple[bool, float]:
+        """Keyframe rules (module docstring, step 5) on the tracks kept from the previous frame."""
+        if not self._kf_xy:
+            return True, 0.0
+        shared = [k for k, i in enumerate(ids) if int(i) in self._kf_xy]
+        if not shared:
+            return True, float("inf")
+        kf = np.array([self._kf_xy[int(ids[k])] for k in shared])
+        parallax = float(np.mean(np.linalg.norm(xy[shared] - kf, axis=1)) * self.camera.focal_px)
+        few = len(shared) < self.cfg.keyframe_min_tracked_ratio * self._kf_count
+        return bool(parallax >= self.cfg.keyframe_parallax_px or few), parallax
+
+
+def _greedy_min_dist(pts: np.ndarray, min_dist: float, want: int) -> np.ndarray:
+    """The first `want` points of `pts` (strongest first) no closer than min_dist to a kept one."""
+    kept: list[np.ndarray] = []
+    r2 = min_dist * min_dist
+    for p in pts:
+        if kept and np.min(np.sum((np.asarray(kept) - p) ** 2, axis=1)) < r2:
+            continue
+        kept.append(p)
+        if len(kept) >= want:
+            break
+    return np.asarray(kept, np.float64).reshape(-1, 2)
+
+
+def klt_match(img_a: np.ndarray, img_b: np.ndarray, px_a: np.ndarray, config: CameraConfig | None = None,
+              px_b_init: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Pyramidal KLT of pixels `px_a` (N, 2) from grey image a into b (e.g. a stereo pair) with the
+    forward-backward check of `config`. Returns (px_b (N, 2), ok (N,) bool)."""
+    cfg = config or CameraConfig()
+    win = int(cfg.klt_window_px)
+    lk = dict(winSize=(win, win), maxLevel=int(cfg.klt_levels),
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    px_a = np.asarray(px_a, np.float64).reshape(-1, 2)
+    if len(px_a) == 0:
+        return np.zeros((0, 2)), np.zeros(0, bool)
+    p0 = px_a.astype(np.float32).reshape(-1, 1, 2)
+    init = None if px_b_init is None else np.asarray(px_b_init, np.float32).reshape(-1, 1, 2)
+    flags = 0 if init is None else cv2.OPTFLOW_USE_INITIAL_FLOW
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(to_gray(img_a), to_gray(img_b), p0, init, flags=flags, **lk)
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(to_gray(img_b), to_gray(img_a), p1, p0.copy(),
+                                           flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+    p1 = p1.reshape(-1, 2).astype(np.float64)
+    fb = np.linalg.norm(p0b.reshape(-1, 2) - px_a, axis=1)
+    h, w = to_gray(img_b).shape
+    inside = (p1[:, 0] >= _BORDER_PX) & (p1[:, 0] <= w - 1 - _BORDER_PX) & (p1[:, 1] >= _BORDER_PX) \
+        & (p1[:, 1] <= h - 1 - _BORDER_PX)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= cfg.fb_max_err_px) & inside
+    return p1, ok
