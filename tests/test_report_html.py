@@ -58,7 +58,7 @@ def _results(d, *, gt=True, seed=0):
                          for i, s in enumerate(STAGES)},
               "source_damage": {"skipped": {"out_of_order": 3}, "repaired": {"nan_points_dropped": 1200},
                                 "warnings": ["accelerometer reports g units <scaled>"], "errors": [], "truncated": False},
-              "warnings": []}
+              "warnings": [], "map": {"points": 123456, "voxel_m": 0.05}}
     if gt:
         report["accuracy"] = {"ate_rmse_m": 0.0421, "ate_mean_m": 0.0375, "ate_max_m": 0.1125, "matched": 298,
                               "align": "se3", "rpe": {"trans_pct_median": 0.875}}
@@ -98,6 +98,7 @@ def test_report_has_pictures_and_the_numbers_of_report_json(tmp_path):
     assert _table_value(visible, "ate_rmse_m") == "0.0421"
     assert _table_value(visible, "rpe.trans_pct_median") == "0.875"
     assert _table_value(visible, "skipped.out_of_order") == "3"
+    assert "<h2>Map</h2>" in visible and _table_value(visible, "points") == "123456"  # any other section
     for i, s in enumerate(STAGES):
         row = re.search(rf"<tr><th>{s}</th>(.*?)</tr>", visible).group(1)
         cells = re.findall(r"<td>([^<]*)</td>", row)

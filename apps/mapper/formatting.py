@@ -52,9 +52,13 @@ def format_convert(summary: dict, out_path) -> str:
     rows = [[topic, n] for topic, n in sorted(counts.items())]
     lines = [f"wrote {out_path}", table(["topic", "messages"], rows)]
     dmg = summary.get("damage") or {}
-    skipped = sum((dmg.get("skipped") or {}).values())
-    if skipped:
-        lines.append(f"skipped {skipped} damaged messages: {dmg.get('skipped')}")
+    skipped = dmg.get("skipped") or {}
+    ignored = {k: v for k, v in skipped.items() if k.startswith("unsupported")}
+    damaged = {k: v for k, v in skipped.items() if k not in ignored}
+    if damaged:
+        lines.append(f"skipped {sum(damaged.values())} damaged messages: {damaged}")
+    if ignored:
+        lines.append(f"ignored {sum(ignored.values())} messages of unsupported types/encodings")
     return "\n".join(lines)
 
 

@@ -235,10 +235,12 @@ class ViewerWindow:
         def done(img) -> None:
             if self._shot_state == "done":
                 return
-            ok = self.o3d.io.write_image(path, img)
-            if not ok:
+            root, ext = os.path.splitext(path)
+            tmp = f"{root}.tmp{ext or '.png'}"
+            if not self.o3d.io.write_image(tmp, img):
                 log.error("could not write the screenshot %s", path)
                 exit_process(1)
+            os.replace(tmp, path)
             self._shot_state = "done"
             if self.exit_after_s is None:
                 exit_process(0)

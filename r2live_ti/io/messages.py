@@ -242,11 +242,18 @@ def _malformed_errors() -> tuple:
 _MALFORMED = _malformed_errors()
 
 
+# No MEMS IMU in use measures beyond these (BMI088: 34.9 rad/s, 24 g); larger values are damage.
+MAX_PLAUSIBLE_GYRO_RAD_S = 100.0
+MAX_PLAUSIBLE_ACCEL_M_S2 = 2000.0
+
+
 def _decode_imu(msg, topic: str, ctx: DecodeContext) -> ImuSample:
     stamp = header_stamp_ns(msg)
     gyro, accel = _vec3(msg.angular_velocity), _vec3(msg.linear_acceleration)
     if not (np.isfinite(gyro).all() and np.isfinite(accel).all()):
         raise DecodeError(f"non-finite IMU values gyro={gyro} accel={accel}")
+    if np.abs(gyro).max() > MAX_PLAUSIBLE_GYRO_RAD_S or np.abs(accel).max() > MAX_PLAUSIBLE_ACCEL_M_S2:
+        raise DecodeError(f"implausible IMU values gyro={gyro} rad/s accel={accel} (damaged message?)")
     scale = _accel_scale(ctx, topic, float(np.linalg.norm(accel)))
     return ImuSample(stamp_ns=stamp, gyro_rad_s=gyro, accel_m_s2=accel * scale, topic=topic)
 

@@ -337,7 +337,7 @@ class TaichiVoxelMap:
         which halves the pass on the CPU) and the permutation. The ESIKF passes the same scan on
         every iteration, so the order is cached and reused while the points are unchanged."""
         last = self._order_cache
-        if last is not None and last[0].shape == pts.shape and np.array_equal(last[0], pts):
+        if last is not None and last[0].shape == pts.shape and np.array_equal(last[0], pts, equal_nan=True):
             return last[1], last[2]
         keys, _ = voxel_keys(pts, self.params.voxel_size_m)
         perm = np.argsort(pack_keys(keys), kind="stable")

@@ -213,14 +213,18 @@ def fmt_value(v) -> str:
 
 
 def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """(dotted key, value) rows of the scalars of a nested dict; None values, and sub-dicts that
+    report zero samples ({"n": 0, ...}), are left out; short numeric lists are joined."""
     out = []
     for k, v in d.items():
         key = f"{prefix}{k}"
+        if v is None or (isinstance(v, dict) and v.get("n") == 0):
+            continue
         if isinstance(v, dict):
             out += _flatten(v, key + ".")
         elif isinstance(v, (list, tuple)) and len(v) <= 6 and all(isinstance(x, (int, float)) for x in v):
             out.append((key, ", ".join(fmt_value(x) for x in v)))
-        elif isinstance(v, (int, float, str, bool)) or v is None:
+        elif isinstance(v, (int, float, str, bool)):
             out.append((key, v))
     return out
 
@@ -258,11 +262,26 @@ figure{margin:12px 0}img{max-width:100%;border:1px solid #ddd}figcaption{font-si
 .note{font-size:.85em;color:#666}.warn{color:#a40}pre{background:#f6f6f6;padding:8px;overflow:auto;font-size:.8em}"""
 
 
+_SUMMARY_KEYS = ("dataset", "interrupted", "processed_s", "wall_s", "realtime_factor", "error_state")
+_OWN_SECTIONS = ("counts", "timing", "source_damage", "warnings", "accuracy")
+
+
 def _summary_rows(rep: dict) -> list[tuple[str, object]]:
-    keys = ("dataset", "interrupted", "processed_s", "wall_s", "realtime_factor", "error_state")
-    rows = [(k, rep[k]) for k in keys if k in rep]
+    rows = [(k, rep[k]) for k in _SUMMARY_KEYS if k in rep]
+    rows += [(k, v) for k, v in rep.items() if k not in _SUMMARY_KEYS and isinstance(v, (int, float, str, bool))]
     rows += [(f"counts.{k}", v) for k, v in (rep.get("counts") or {}).items()]
     return rows
+
+
+def _other_sections(rep: dict) -> list[str]:
+    """A table for every other nested object of report.json (e.g. "estimator", "map")."""
+    out = []
+    for k, v in rep.items():
+        if isinstance(v, dict) and k not in _OWN_SECTIONS and v:
+            rows = _flatten(v)
+            if rows:
+                out += [f"<h2>{html.escape(str(k).replace('_', ' ').capitalize())}</h2>", _kv_table(rows)]
+    return out
 
 
 def _damage_section(rep: dict) -> str:
@@ -337,8 +356,7 @@ def write_report_html(results_dir: str | Path, out_path: str | Path | None = Non
     hp = health_picture(health)
     if hp is not None:
         sec += ["<h2>Health</h2>", _img("Health over time", hp)]
-    if isinstance(rep.get("estimator"), dict):
-        sec += ["<h2>Estimator</h2>", _kv_table(_flatten(rep["estimator"]))]
+    sec += _other_sections(rep)
     sec += ["<h2>Input damage and warnings</h2>", _damage_section(rep),
             "<details><summary>report.json</summary><pre>" + html.escape(json.dumps(rep, indent=2)) + "</pre></details>"]
     page = ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>r2live_ti report</title>"

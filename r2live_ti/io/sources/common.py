@@ -16,8 +16,8 @@ A container source only knows how to walk its file and hand out raw messages
 - `parse_calibration_values`: JSON/YAML strings in metadata records -> Python values.
 
 Damage counters used (DamageReport.skipped): undecodable, duplicate_stamp, out_of_order,
-bad_stamp, unsupported_encoding, unknown_channel / unknown_connection, damaged_chunk,
-damaged_bytes (bytes jumped over while re-synchronising). Time jumps lose nothing and are counted
+bad_stamp, unsupported_encoding, unknown_channel / unknown_connection, damaged_chunk (bytes
+jumped over while re-synchronising are named in the error text). Time jumps lose nothing and are counted
 under repaired["time_jump"] (DamageReport has no counter for notes), with a warning each.
 """
 from __future__ import annotations

@@ -230,7 +230,6 @@ class McapScanner:
             self.report.error(f"damaged record at byte {pos} ({why}); nothing readable after it")
             self._cut_short(pos, why)
             return None
-        self.report.skip("damaged_bytes", nxt - pos)
         self.report.error(f"damaged record at byte {pos} ({why}); skipped {nxt - pos} bytes to byte {nxt}")
         return nxt
 

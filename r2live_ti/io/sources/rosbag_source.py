@@ -249,7 +249,7 @@ class Ros1Scanner:
         _used, err = yield from self._inner(raw, pos)
         if err:
             self.report.skip("damaged_chunk")
-            self.report.error(f"chunk at byte {pos}: {err}; the rest of the chunk was skipped")
+            self.report.error(f"chunk at byte {pos}: {err}; the damaged part of the chunk was skipped")
 
     def _inner(self, raw: bytes, chunk_pos: int):
         """Records inside a chunk; returns (bytes consumed, error or None). Garbage inside an
@@ -266,7 +266,6 @@ class Ros1Scanner:
                 err = err or f"damaged record at chunk offset {p} ({exc})"
                 if nxt is None:
                     return p, err
-                self.report.skip("damaged_bytes", nxt - p)
                 p = nxt
                 continue
             body = view[p + 8 + hlen:p + 8 + hlen + dlen]
@@ -313,7 +312,6 @@ class Ros1Scanner:
             self.report.error(f"damaged record at byte {pos} ({why}); nothing readable after it")
             self._cut_short(pos, why)
             return None
-        self.report.skip("damaged_bytes", nxt - pos)
         self.report.error(f"damaged record at byte {pos} ({why}); skipped {nxt - pos} bytes to byte {nxt}")
         return nxt
 

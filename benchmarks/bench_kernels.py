@@ -1,0 +1,169 @@
+"""Kernel benchmark: Taichi vs the NumPy / SciPy references on the same inputs (issue 7, item 1).
+
+Stages: voxel-map insert, kNN (k = 5, vs scipy cKDTree over the stored points), closed-form plane
+fit (vs batched numpy eigh), the fused LiDAR pass (vs the NumPy reference backend) and the A/b
+reduction alone (vs (H*w).T @ H), for 5k / 20k / 100k points. Parity is checked in the same run.
+Prints a markdown table of ms per call (median / p95 after warm-up) and the speed ratio.
+
+    python3 benchmarks/bench_kernels.py [--arch cpu|cuda|vulkan] [--sizes 5000 20000 100000]
+                                        [--reps 20] [--write docs/benchmarks_kernels.md]
+
+The scene is a deterministic synthetic room (tilted walls, 0.3 mm..3 mm noise): a 300k-point map
+(0.5 m voxels, 20 points each) and query scans drawn from the same surfaces at a pose 2 cm / 1 deg
+off the truth. Timings vary +-30 % on shared machines; the load average is printed with them.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from r2live_ti import runtime
+from r2live_ti.config import Config, replace
+from r2live_ti.geometry import exp_so3
+
+
+def room(rng, n, half=15.0, height=5.0, noise=0.003):
+    f = rng.integers(0, 6, n)
+    u, v = rng.uniform(-1, 1, (2, n))
+    x, y, z = u * half, v * half, (v * 0.5 + 0.5) * height
+    p = np.zeros((n, 3))
+    p[f == 0] = np.c_[x, y, np.zeros(n)][f == 0]
+    p[f == 1] = np.c_[x, y, height + 0.1 * x][f == 1]
+    p[f == 2] = np.c_[-half + 0.2 * z, x, z][f == 2]
+    p[f == 3] = np.c_[np.full(n, half), x, z][f == 3]
+    p[f == 4] = np.c_[x, -half - 0.1 * z, z][f == 4]
+    p[f == 5] = np.c_[x, np.full(n, half), z][f == 5]
+    return (p + rng.normal(0, noise, (n, 3))).astype(np.float32)
+
+
+def timeit(fn, reps: int, warmup: int = 2) -> np.ndarray:
+    for _ in range(warmup):
+        fn()
+    runtime.sync()
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        runtime.sync()
+        out.append(time.perf_counter() - t0)
+    return np.array(out) * 1e3
+
+
+def row(stage, n, t_ti, t_ref, ref_name, parity):
+    med_t, med_r = np.median(t_ti), np.median(t_ref)
+    return (f"| {stage} | {n} | {med_t:.2f} | {np.percentile(t_ti, 95):.2f} | {ref_name} | {med_r:.2f} | "
+            f"{np.percentile(t_ref, 95):.2f} | {med_r / med_t:.1f}x | {parity} |")
+
+
+def bench_size(n, maps, cfg, rng, reps, lu, ti):
+    from r2live_ti.map import VoxelMap
+    from r2live_ti.map.reference import plane_fit
+    from r2live_ti.map.voxel_map import unpack_result
+
+    tmap, nmap = maps
+    lines = []
+    ref_reps = max(3, reps // 4)
+    # 1. insert n points into a fresh map
+    cloud = room(rng, n)
+    fresh = {}
+
+    def ins(backend):
+        m = fresh[backend] = VoxelMap(cfg.map, cfg.lidar, backend=backend)
+        return m.insert(cloud, np.zeros(3))
+    t_ti = timeit(lambda: ins("taichi"), reps)
+    t_np = timeit(lambda: ins("numpy"), ref_reps, warmup=1)
+    same = np.array_equal(fresh["taichi"].points(), fresh["numpy"].points())
+    lines.append(row("insert (+downsample)", n, t_ti, t_np, "NumPy ref", "identical" if same else "DIFFERENT"))
+    # 2. kNN over the big map
+    q = room(rng, n) + rng.normal(0, 0.02, (n, 3)).astype(np.float32)
+    tree = cKDTree(tmap.points().astype(np.float64))
+    t_ti = timeit(lambda: tmap.knn(q, 5), reps)
+    t_kd = timeit(lambda: tree.query(q, k=5, workers=-1), reps)
+    d_t, _ = tmap.knn(q, 5)
+    d_n, _ = nmap.knn(q, 5)
+    d_kd, _ = tree.query(q, k=5, workers=-1)
+    agree = np.mean(np.all(np.abs(d_t - d_kd) < 1e-6, axis=1))
+    par = f"ref {'identical' if np.allclose(d_t, d_n, rtol=1e-12) else 'DIFFERENT'}; = kd-tree on {100 * agree:.0f}%"
+    lines.append(row("kNN k=5 (7 voxels)", n, t_ti, t_kd, "cKDTree", par))
+    # 3. plane fit of n 5-point patches
+    patches = tmap.knn(q, 5)[1]
+    ok = np.all(np.isfinite(patches), axis=(1, 2))
+    patches = np.ascontiguousarray(patches[ok])
+    out = np.zeros((len(patches), 10))
+    t_ti = timeit(lambda: lu.plane_fit_batch(patches, out), reps)
+    t_np = timeit(lambda: plane_fit(patches), ref_reps)
+    _, lam, nrm = plane_fit(patches)
+    sep = (lam[:, 1] - lam[:, 0]) > 1e-6 * lam[:, 2]
+    cos = np.abs(np.einsum("ij,ij->i", out[sep, 6:9], nrm[sep]))
+    lines.append(row("plane fit (closed form)", len(patches), t_ti, t_np, "np.linalg.eigh",
+                     f"min |cos| {cos.min():.9f}"))
+    # 4. the fused pass
+    R = exp_so3(np.array([0.01, -0.01, 0.012]))
+    p = np.array([0.02, -0.01, 0.01])
+    scan = room(rng, n)
+    t_ti = timeit(lambda: tmap.lidar_normal_equations(scan, R, p), reps)
+    t_np = timeit(lambda: nmap.lidar_normal_equations(scan, R, p), ref_reps, warmup=1)
+    a, b = tmap.lidar_normal_equations(scan, R, p), nmap.lidar_normal_equations(scan, R, p)
+    err = max(np.abs(a.A - b.A).max() / np.abs(b.A).max(), np.abs(a.b - b.b).max() / np.abs(b.b).max())
+    par = f"count {'=' if a.n_inliers == b.n_inliers else '!='}, A/b rel {err:.1e}"
+    lines.append(row("fused pass", n, t_ti, t_np, "NumPy ref", par))
+    # 5. the reduction alone
+    H, e, w = rng.normal(size=(n, 6)), rng.normal(size=n) * 0.05, rng.uniform(100, 2500, n)
+    n_chunks = min(256, max(1, -(-n // 32)))
+    chunk = -(-n // n_chunks)
+    n_chunks = -(-n // chunk)
+    partial = ti.ndarray(ti.f64, (n_chunks, lu.NSLOT))
+    res = np.zeros(lu.NSLOT)
+    t_ti = timeit(lambda: lu.reduce_rows(H, e, w, partial, res, n_chunks, chunk), reps)
+    t_np = timeit(lambda: ((H * w[:, None]).T @ H, H.T @ (w * e)), reps)
+    r = unpack_result(res, n)
+    err = np.abs(r.A - (H * w[:, None]).T @ H).max() / np.abs(r.A).max()
+    lines.append(row("A/b reduction (6x6)", n, t_ti, t_np, "(H*w).T@H", f"rel {err:.1e}"))
+    return lines
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 100000])
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--map-points", type=int, default=300_000)
+    ap.add_argument("--write", type=Path, default=None, help="also write the table to this markdown file")
+    args = ap.parse_args(argv)
+    used = runtime.init(args.arch)
+    import taichi as ti
+
+    from r2live_ti.kernels import lidar_update as lu
+    from r2live_ti.map import VoxelMap
+
+    rng = np.random.default_rng(7)
+    cfg = replace(Config(), map={"capacity_voxels": 200_000})
+    cloud = room(rng, args.map_points)
+    maps = (VoxelMap(cfg.map, cfg.lidar, backend="taichi"), VoxelMap(cfg.map, cfg.lidar, backend="numpy"))
+    for m in maps:
+        m.insert(cloud, np.zeros(3))
+    head = [f"# Kernel benchmark ({used}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
+            f"load average {os.getloadavg()[0]:.1f})", "",
+            f"Map: {maps[0].num_points} points in {maps[0].num_voxels} voxels (0.5 m, <= 20 per voxel). "
+            "ms per call, median / p95 after warm-up; ratio = reference median / Taichi median.", "",
+            "| stage | N | Taichi ms | p95 | reference | ref ms | p95 | ratio | parity |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    lines = []
+    for n in args.sizes:
+        lines += bench_size(n, maps, cfg, rng, args.reps, lu, ti)
+        print("\n".join(head + lines) if n == args.sizes[-1] else f"... {n} done", flush=True)
+    if args.write:
+        args.write.parent.mkdir(parents=True, exist_ok=True)
+        args.write.write_text("\n".join(head + lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

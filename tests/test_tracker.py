@@ -1,0 +1,240 @@
+"""FeatureTracker: true flow on synthetic images, RANSAC, ids, budget/spacing, keyframes,
+determinism, and tracking on the real EuRoC V1_01 cam0 images."""
+from __future__ import annotations
+
+import collections
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from r2live_ti.config import CameraConfig
+from r2live_ti.errors import CalibrationError, DatasetError
+from r2live_ti.estimator.vision.camera_model import CameraModel
+from r2live_ti.estimator.vision.tracker import FeatureTracker, klt_match, to_gray
+from r2live_ti.geometry import exp_so3
+
+EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc_v1_01_micro"
+W, H = 640, 512
+PINHOLE = CameraModel(W, H, 430.0, 430.0, 319.5, 255.5)
+
+
+def band_limited(seed: int, dx: float = 0.0, dy: float = 0.0, w: int = W, h: int = H, n: int = 120) -> np.ndarray:
+    """A sum of random sinusoids (wavelengths 8..60 px) sampled at pixel centres shifted by (dx, dy):
+    an exact sub-pixel translation (no interpolation), the content moving by +(dx, dy)."""
+    rng = np.random.default_rng(seed)
+    lam, th = rng.uniform(8, 60, n), rng.uniform(0, np.pi, n)
+    ph, amp = rng.uniform(0, 2 * np.pi, n), rng.uniform(0.5, 1.0, n)
+    kx, ky = 2 * np.pi / lam * np.cos(th), 2 * np.pi / lam * np.sin(th)
+    ex = np.exp(1j * np.outer(kx, np.arange(w) - dx))
+    ey = np.exp(1j * np.outer(ky, np.arange(h) - dy))
+    img = np.einsum("n,ny,nx->yx", amp * np.exp(1j * ph), ey, ex).real
+    return np.clip(np.round(img / img.std() * 40 + 128), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def big_texture():
+    return band_limited(7, w=W + 400, h=H + 300)
+
+
+def _flow(f0, f1):
+    """Matched positions of the ids present in both frames: (px0, px1)."""
+    common, i0, i1 = np.intersect1d(f0.ids, f1.ids, return_indices=True)
+    return f0.px[i0], f1.px[i1]
+
+
+def test_translated_pair_has_the_true_subpixel_flow():
+    a, b = band_limited(0), band_limited(0, 3.3, -2.1)
+    tr = FeatureTracker(PINHOLE)
+    f0, f1 = tr.track(0.0, a), tr.track(0.05, b)
+    assert len(f0) == 150 and f0.is_new.all() and f0.is_keyframe
+    p0, p1 = _flow(f0, f1)
+    assert len(p0) >= 140                               # only a few near the border are lost
+    err = np.linalg.norm(p1 - p0 - [3.3, -2.1], axis=1)
+    inner = PINHOLE.in_image(p0, 15.0)                  # KLT window fully inside the image
+    assert np.median(err) < 0.03 and np.percentile(err[inner], 95) < 0.08
+    # normalised coordinates and velocity agree with the pixels (no distortion: xy = (px - c) / f)
+    np.testing.assert_allclose(f1.xy, (f1.px - [319.5, 255.5]) / 430.0, atol=1e-12)
+    kept = ~f1.is_new
+    np.testing.assert_allclose(np.median(f1.velocity[kept], axis=0), np.array([3.3, -2.1]) / 430.0 / 0.05,
+                               rtol=0.02)
+
+
+def test_ids_stable_unique_and_budget_and_spacing_respected(big_texture):
+    cfg = CameraConfig(max_features=120, min_feature_dist_px=25.0)
+    tr = FeatureTracker(PINHOLE, cfg)
+    seen_ids, prev, frames = set(), None, []
+    for k in range(25):                                  # content moves (-4, -3) px per frame, exactly
+        x0, y0 = 4 * k, 3 * k
+        f = tr.track(0.05 * k, np.ascontiguousarray(big_texture[y0:y0 + H, x0:x0 + W]))
+        frames.append(f)
+        assert len(f) <= 120 and len(np.unique(f.ids)) == len(f)
+        d = np.linalg.norm(f.px[:, None] - f.px[None], axis=2) + np.eye(len(f)) * 1e9
+        assert d.min() >= 25.0 - 1.0                     # spacing (1 px slack for rounding of the mask)
+        new = set(f.new_ids.tolist())
+        assert not (new & seen_ids)                      # ids are never reused
+        if prev is not None:
+            assert min(new, default=max(seen_ids) + 1) > max(seen_ids)   # new ids increase
+            p0, p1 = _flow(prev, f)
+            err = np.linalg.norm(p1 - p0 - [-4.0, -3.0], axis=1)
+            assert np.median(err) < 0.05 and len(p0) >= 0.8 * len(prev)
+        seen_ids |= new
+        prev = f
+    assert sum(len(f.new_ids) for f in frames[1:]) > 0   # features leaving the view were replaced
+    assert all(np.array_equal(f.track_len[~f.is_new] - 1,
+                              frames[k - 1].track_len[np.searchsorted(frames[k - 1].ids, f.ids[~f.is_new])])
+               for k, f in enumerate(frames) if k > 0)
+
+
+def test_keyframes_follow_the_parallax_rule(big_texture):
+    cfg = CameraConfig(keyframe_parallax_px=10.0)
+    tr = FeatureTracker(PINHOLE, cfg)
+    kfs = []
+    for k in range(13):                                  # 3 px per frame: a keyframe every 4 frames
+        f = tr.track(0.05 * k, np.ascontiguousarray(big_texture[0:H, 3 * k:3 * k + W]))
+        if f.is_keyframe:
+            kfs.append(k)
+            assert k == 0 or f.parallax_px >= 10.0
+        else:
+            assert f.parallax_px < 10.0
+    assert kfs == [0, 4, 8, 12]
+    static = FeatureTracker(PINHOLE, cfg)
+    img = np.ascontiguousarray(big_texture[0:H, 0:W])
+    assert [static.track(0.05 * k, img).is_keyframe for k in range(5)] == [True, False, False, False, False]
+
+
+def test_ransac_rejects_an_independently_moving_patch():
+    """Background: uniform shift = camera translation over a fronto-parallel plane (epipolar lines
+    horizontal); a patch moving vertically violates the epipolar constraint."""
+    tr = FeatureTracker(PINHOLE, CameraConfig(max_features=200, min_feature_dist_px=15.0))
+    a = band_limited(3)
+    f0 = tr.track(0.0, a)
+    b = band_limited(3, 2.0, 0.0)
+    y0, y1, x0, x1 = 150, 350, 200, 420
+    b[y0:y1, x0:x1] = band_limited(3, 0.0, 6.0)[y0:y1, x0:x1]
+    f1 = tr.track(0.05, b)
+    in_patch = (f0.px[:, 0] > x0 + 15) & (f0.px[:, 0] < x1 - 15) & (f0.px[:, 1] > y0 + 15) & (f0.px[:, 1] < y1 - 25)
+    patch_ids = f0.ids[in_patch]
+    assert len(patch_ids) >= 10
+    survived = np.isin(patch_ids, f1.ids[~f1.is_new])
+    assert survived.sum() <= 1 and f1.counts["lost_ransac"] >= 0.8 * len(patch_ids)
+    p0, p1 = _flow(f0, f1)
+    np.testing.assert_allclose(np.median(p1 - p0, axis=0), [2.0, 0.0], atol=0.02)
+
+
+def test_rotation_prior_keeps_tracks_through_a_fast_turn(big_texture):
+    """Pure rotation: the true map is the homography K R^T K^-1; a 5 deg yaw per frame (~38 px)."""
+    base = np.ascontiguousarray(big_texture[100:100 + H, 150:150 + W])
+    K = PINHOLE.K
+    R_step = exp_so3(np.array([0.0, np.radians(5.0), 0.0]))
+    tr = FeatureTracker(PINHOLE, CameraConfig(klt_levels=1))
+    f0 = tr.track(0.0, base)
+    Hm = K @ R_step.T @ np.linalg.inv(K)
+    img1 = cv2.warpPerspective(base, Hm, (W, H), flags=cv2.INTER_CUBIC)
+    f1 = tr.track(0.05, img1, R_prev_cur=R_step)
+    p0, p1 = _flow(f0, f1)
+    q = cv2.perspectiveTransform(p0.reshape(-1, 1, 2), Hm)[:, 0]
+    assert len(p0) >= 60
+    assert np.median(np.linalg.norm(p1 - q, axis=1)) < 0.15
+    no_prior = FeatureTracker(PINHOLE, CameraConfig(klt_levels=1))
+    no_prior.track(0.0, base)
+    assert len(_flow(f0, no_prior.track(0.05, img1))[0]) < len(p0) // 2   # the prior is what made it work
+
+
+def test_fast_detector_budget_and_spacing():
+    cfg = CameraConfig(detector="fast", fast_threshold=10, max_features=150, min_feature_dist_px=20.0)
+    f = FeatureTracker(PINHOLE, cfg).track(0.0, band_limited(5))
+    assert 100 <= len(f) <= 150
+    d = np.linalg.norm(f.px[:, None] - f.px[None], axis=2) + np.eye(len(f)) * 1e9
+    assert d.min() >= 19.0
+    cells = np.minimum((f.px[:, 1] * 6 / H).astype(int), 5) * 8 + np.minimum((f.px[:, 0] * 8 / W).astype(int), 7)
+    assert np.bincount(cells, minlength=48).max() <= int(np.ceil(150 / 48))   # the grid spreads them
+
+
+def test_flat_image_gives_no_features_and_bad_input_is_typed():
+    tr = FeatureTracker(PINHOLE)
+    assert len(tr.track(0.0, np.full((H, W), 90, np.uint8))) == 0
+    with pytest.raises(CalibrationError, match="differs from the camera calibration"):
+        tr.track(0.1, np.zeros((480, 752), np.uint8))
+    with pytest.raises(DatasetError, match="uint8"):
+        tr.track(0.1, np.zeros((H, W), np.float32))
+    bgr = np.dstack([band_limited(1)] * 3)
+    assert np.array_equal(to_gray(bgr, "bgr8"), band_limited(1))
+    assert len(tr.track(0.2, bgr)) > 0
+
+
+# ---- real images ------------------------------------------------------------------------------
+
+def _euroc_frames(n=None, camera="cam0"):
+    if not (EUROC / "mav0" / camera / "data.csv").is_file():
+        pytest.skip(f"EuRoC micro recording not found at {EUROC} (../shared/data beside the repository)")
+    from r2live_ti.io.sources.euroc_source import EurocSource
+
+    src = EurocSource(EUROC, roles=("camera",), cameras=[camera])
+    cam = CameraModel.from_calibration(src.calibration())
+    frames = []
+    for rec in src:
+        frames.append(rec)
+        if n is not None and len(frames) >= n:
+            break
+    return cam, frames
+
+
+@pytest.fixture(scope="module")
+def euroc_tracks():
+    cam, recs = _euroc_frames()
+    tr = FeatureTracker(cam, CameraConfig())
+    t0 = recs[0].stamp_ns
+    return cam, recs, [tr.track((r.stamp_ns - t0) * 1e-9, r.image) for r in recs]
+
+
+def test_euroc_cam0_tracks_are_long_and_consistent(euroc_tracks):
+    """The first 4.7 s of V1_01 are nearly static (2 mm, 0.15 deg of ground-truth motion), so a
+    working tracker keeps almost every corner for the whole sequence and finds the full budget."""
+    cam, recs, frames = euroc_tracks
+    assert len(frames) == 95
+    life = collections.Counter(int(i) for f in frames for i in f.ids)
+    lengths = np.array(list(life.values()))
+    assert np.median(lengths) >= 0.9 * len(frames)
+    assert np.mean([len(f) for f in frames]) >= 140
+    # static camera: a track drifts by far less than a pixel over the whole sequence
+    p0, p1 = _flow(frames[0], frames[-1])
+    assert len(p0) >= 120 and np.median(np.linalg.norm(p1 - p0, axis=1)) < 1.0
+    assert sum(f.is_keyframe for f in frames) <= 3
+    for f in frames:
+        assert {"detect", "klt", "ransac", "total"} <= set(f.timings_ms)
+        assert np.all(np.isfinite(f.xy)) and cam.in_image(f.px).all()
+
+
+def test_euroc_tracking_is_deterministic(euroc_tracks):
+    cam, recs, frames = euroc_tracks
+    tr = FeatureTracker(cam, CameraConfig())
+    t0 = recs[0].stamp_ns
+    for r, ref in zip(recs[:15], frames[:15]):
+        f = tr.track((r.stamp_ns - t0) * 1e-9, r.image)
+        assert np.array_equal(f.ids, ref.ids) and np.array_equal(f.px, ref.px)
+        assert f.is_keyframe == ref.is_keyframe
+
+
+def test_euroc_stereo_klt_matches_satisfy_the_calibrated_epipolar_geometry(euroc_tracks):
+    """cam0 -> cam1 KLT matches at one stamp, checked against the EuRoC extrinsics (T_C0C1)."""
+    cam0, recs, frames = euroc_tracks
+    from r2live_ti.io.sources.euroc_source import EurocSource
+
+    src = EurocSource(EUROC, roles=("camera",), cameras=["cam0", "cam1"])
+    cal = src.calibration()
+    cam1 = CameraModel.from_calibration(cal, camera="cam1")
+    T01 = np.linalg.inv(np.array(cal["cameras"]["cam0"]["T_IC"])) @ np.array(cal["cameras"]["cam1"]["T_IC"])
+    img1 = next(r.image for r in src if r.topic == "cam1" and r.stamp_ns == recs[20].stamp_ns)
+    f = frames[20]
+    px1, ok = klt_match(recs[20].image, img1, f.px)
+    assert ok.sum() >= 30
+    xy1 = cam1.pixel_to_normalized(px1[ok])
+    R, t = T01[:3, :3], T01[:3, 3]
+    E = np.cross(np.eye(3), t) @ R                      # x0^T [t]x R x1 = 0
+    h0 = np.column_stack([f.xy[ok], np.ones(ok.sum())])
+    h1 = np.column_stack([xy1, np.ones(ok.sum())])
+    line = h1 @ E.T
+    dist_px = np.abs(np.sum(h0 * line, axis=1)) / np.linalg.norm(line[:, :2], axis=1) * cam0.focal_px
+    assert np.median(dist_px) < 0.7
