@@ -6,7 +6,7 @@ the largest RSS growth while streaming), what was streamed to disk, and the fina
     python3 benchmarks/bench_dense_map.py                       # 20M points, default budget
     python3 benchmarks/bench_dense_map.py --points 100e6 --max-voxels 2e6
 
-The world: a 10 m wide, 3 m high corridor; the sensor walks along it at 0.5 m per scan and back
+The world: a 10 m wide, 3 m high corridor; the sensor walks along it at 2 m per scan for 250 m and back
 again (a revisit of flushed tiles), each scan seeing floor, ceiling and walls within 30 m (1 cm
 noise), half of the points coloured (camera field of view), all with intensity.
 """
@@ -54,12 +54,39 @@ def pct(v, q):
     return float(np.percentile(np.asarray(v), q))
 
 
+def report(args, dm, out: Path, n_batches: int, per_m, cpu_m, add_s: float, base_rss: float, max_rss: float) -> None:
+    """Print the results table (and run finalize unless --no-finalize)."""
+    st = dm.summary()
+    print(f"dense map benchmark: {n_batches * args.batch / 1e6:.1f}M points in {n_batches} scans of {args.batch}, "
+          f"voxel {dm.voxel_m} m, tile {dm.tile_m} m, budget {int(args.max_voxels)} voxels / {args.max_tiles} tiles")
+    print()
+    print("| measure | value |")
+    print("|---|---|")
+    print(f"| add: time per 1M points, median | {pct(per_m, 50):.3f} s |")
+    print(f"| add: time per 1M points, p95 | {pct(per_m, 95):.3f} s |")
+    print(f"| add: CPU time per 1M points, median / p95 | {pct(cpu_m, 50):.3f} / {pct(cpu_m, 95):.3f} s |")
+    print(f"| add: total wall (excluding point generation) | {add_s:.1f} s |")
+    print(f"| peak voxels in memory (incl. pending) | {st['peak_voxels_in_memory']:,} |")
+    print(f"| RSS baseline -> max while streaming | {base_rss:.0f} -> {max_rss:.0f} MB (+{max_rss - base_rss:.0f} MB) |")
+    print(f"| tiles flushed / segments on disk | {st['tiles_flushed']} / {st['segments_on_disk']} |")
+    print(f"| written to disk while streaming | {st['bytes_written'] / 2**20:.0f} MB |")
+    if not args.no_finalize:
+        t0 = time.perf_counter()
+        res = dm.finalize(out / "map.ply")
+        fin_s = time.perf_counter() - t0
+        size = (out / "map.ply").stat().st_size / 2**20
+        print(f"| finalize: time | {fin_s:.1f} s |")
+        print(f"| finalize: voxels in map.ply | {res['points']:,} ({size:.0f} MB) |")
+        print(f"| finalize: RSS max so far | {max(max_rss, rss_mb()):.0f} MB |")
+    print(f"| process peak RSS (ru_maxrss) | {peak_rss_mb():.0f} MB |")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=float, default=20e6, help="input points in total")
     ap.add_argument("--batch", type=int, default=100_000, help="points per scan")
-    ap.add_argument("--step", type=float, default=0.5, help="sensor motion per scan (m)")
-    ap.add_argument("--turn-after", type=float, default=200.0, help="walk back after this many metres")
+    ap.add_argument("--step", type=float, default=2.0, help="sensor motion per scan (m)")
+    ap.add_argument("--turn-after", type=float, default=250.0, help="walk back after this many metres")
     ap.add_argument("--voxel", type=float, default=MapConfig().dense_voxel_m)
     ap.add_argument("--tile", type=float, default=MapConfig().dense_tile_m)
     ap.add_argument("--max-voxels", type=float, default=MapConfig().dense_max_voxels_in_memory)
@@ -92,29 +119,7 @@ def main() -> int:
         per_m.append((t2 - t1) / args.batch * 1e6)
         max_rss = max(max_rss, rss_mb())
     add_s = time.perf_counter() - t_all - gen_s
-    st = dm.summary()
-    print(f"dense map benchmark: {n_batches * args.batch / 1e6:.1f}M points in {n_batches} scans of {args.batch}, "
-          f"voxel {dm.voxel_m} m, tile {dm.tile_m} m, budget {int(args.max_voxels)} voxels / {args.max_tiles} tiles")
-    print()
-    print("| measure | value |")
-    print("|---|---|")
-    print(f"| add: time per 1M points, median | {pct(per_m, 50):.3f} s |")
-    print(f"| add: time per 1M points, p95 | {pct(per_m, 95):.3f} s |")
-    print(f"| add: CPU time per 1M points, median / p95 | {pct(cpu_m, 50):.3f} / {pct(cpu_m, 95):.3f} s |")
-    print(f"| add: total wall (excluding point generation) | {add_s:.1f} s |")
-    print(f"| peak voxels in memory (incl. pending) | {st['peak_voxels_in_memory']:,} |")
-    print(f"| RSS baseline -> max while streaming | {base_rss:.0f} -> {max_rss:.0f} MB (+{max_rss - base_rss:.0f} MB) |")
-    print(f"| tiles flushed / segments on disk | {st['tiles_flushed']} / {st['segments_on_disk']} |")
-    print(f"| written to disk while streaming | {st['bytes_written'] / 2**20:.0f} MB |")
-    if not args.no_finalize:
-        t0 = time.perf_counter()
-        res = dm.finalize(out / "map.ply")
-        fin_s = time.perf_counter() - t0
-        size = (out / "map.ply").stat().st_size / 2**20
-        print(f"| finalize: time | {fin_s:.1f} s |")
-        print(f"| finalize: voxels in map.ply | {res['points']:,} ({size:.0f} MB) |")
-        print(f"| finalize: RSS max so far | {max(max_rss, rss_mb()):.0f} MB |")
-    print(f"| process peak RSS (ru_maxrss) | {peak_rss_mb():.0f} MB |")
+    report(args, dm, out, n_batches, per_m, cpu_m, add_s, base_rss, max_rss)
     dm.close()
     if tmp is not None:
         tmp.cleanup()

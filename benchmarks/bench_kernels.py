@@ -72,13 +72,19 @@ def bench_size(n, maps, cfg, rng, reps, lu, ti):
     ref_reps = max(3, reps // 4)
     # 1. insert n points into a fresh map
     cloud = room(rng, n)
-    fresh = {}
+    fresh = {b: VoxelMap(cfg.map, cfg.lidar, backend=b) for b in ("taichi", "numpy")}
 
-    def ins(backend):
-        m = fresh[backend] = VoxelMap(cfg.map, cfg.lidar, backend=backend)
-        return m.insert(cloud, np.zeros(3))
-    t_ti = timeit(lambda: ins("taichi"), reps)
-    t_np = timeit(lambda: ins("numpy"), ref_reps, warmup=1)
+    def ins(backend, k):  # insert into an emptied map (clearing is not timed)
+        times = []
+        for _ in range(k + 1):
+            fresh[backend].clear()
+            runtime.sync()
+            t0 = time.perf_counter()
+            fresh[backend].insert(cloud, np.zeros(3))
+            runtime.sync()
+            times.append(time.perf_counter() - t0)
+        return np.array(times[1:]) * 1e3
+    t_ti, t_np = ins("taichi", reps), ins("numpy", ref_reps)
     same = np.array_equal(fresh["taichi"].points(), fresh["numpy"].points())
     lines.append(row("insert (+downsample)", n, t_ti, t_np, "NumPy ref", "identical" if same else "DIFFERENT"))
     # 2. kNN over the big map

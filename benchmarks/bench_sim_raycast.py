@@ -9,10 +9,14 @@ set (20 Hz 640x512 camera + 10 Hz LiDAR) on the chosen backend:
 
 Poses are spread along the world's waypoints (camera looking along the path); the LiDAR pose
 moves along the path at 1.3 m/s with per-point pose evaluation, as in the simulator.
+Besides wall-clock time the table gives the process CPU time per call (all threads together),
+which is less disturbed by other processes on a shared machine: on an idle machine with T
+threads the wall time is about CPU time / T for the kernels.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -45,9 +49,22 @@ def _lidar_pose_fn(wp: np.ndarray, speed_m_s: float = 1.3):
     return pose_fn, s[-1] / speed_m_s
 
 
-def _stats(ms: list[float]) -> str:
-    a = np.asarray(ms)
-    return f"{np.median(a):8.2f} | {np.percentile(a, 95):8.2f}"
+class _Timer:
+    """Wall and process-CPU milliseconds of a block."""
+
+    def __enter__(self):
+        self.w, self.c = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall_ms = (time.perf_counter() - self.w) * 1e3
+        self.cpu_ms = (time.process_time() - self.c) * 1e3
+
+
+def _stats(samples: list) -> str:
+    w = np.asarray([s[0] for s in samples])
+    c = np.asarray([s[1] for s in samples])
+    return f"{np.median(w):8.2f} | {np.percentile(w, 95):8.2f} | {np.median(c):8.2f} | {np.percentile(c, 95):8.2f}"
 
 
 def main() -> None:
@@ -87,9 +104,9 @@ def main() -> None:
         ms = []
         for k in ks:
             R, p = _frame(wp, int(k))
-            t = time.perf_counter()
-            cam.render(rc, R, p, rng, encoding=enc)
-            ms.append((time.perf_counter() - t) * 1e3)
+            with _Timer() as tm:
+                cam.render(rc, R, p, rng, encoding=enc)
+            ms.append((tm.wall_ms, tm.cpu_ms))
         rows.append((f"camera {cam.width}x{cam.height} {enc}", ms))
 
     # 2. LiDAR scans with per-point poses along the path
@@ -98,17 +115,17 @@ def main() -> None:
     for model in models:
         spec = lidar_spec(model)
         simulate_scan(rc, pose_fn, 0.0, rng, spec)
-        ms, npts = [], []
+        ms, npts, pose_ms = [], [], []
         for t0 in np.linspace(0.0, duration_s - 0.2, args.scans):
-            t = time.perf_counter()
-            scan = simulate_scan(rc, pose_fn, float(t0), rng, spec)
-            ms.append((time.perf_counter() - t) * 1e3)
+            with _Timer() as tm:
+                scan = simulate_scan(rc, pose_fn, float(t0), rng, spec)
+            ms.append((tm.wall_ms, tm.cpu_ms))
             npts.append(scan.points_L.shape[0])
+            with _Timer() as tp:
+                pose_fn(float(t0) + np.linspace(0.0, 0.1, spec.points_per_scan))
+            pose_ms.append((tp.wall_ms, tp.cpu_ms))
         rows.append((f"lidar {model} ({spec.points_per_scan} beams, ~{int(np.median(npts))} returns)", ms))
-        times = np.linspace(0.0, 0.1, spec.points_per_scan)
-        t = time.perf_counter()
-        pose_fn(times)
-        rows.append((f"  of which pose_fn ({spec.points_per_scan} poses)", [(time.perf_counter() - t) * 1e3]))
+        rows.append((f"  of which this benchmark's pose_fn ({spec.points_per_scan} poses)", pose_ms))
 
     # 3. parity spot check on a few hundred rays
     o = wp[rng.integers(len(wp), size=400)]
@@ -120,16 +137,18 @@ def main() -> None:
     print(f"\n### Ray caster: world `{args.world}` ({world.num_surfaces} quads, grid {rc.grid.dims} x "
           f"{rc.grid.cell_m.tolist()} m, built in {build_ms:.0f} ms), backend {used}, "
           f"threads {args.threads or 'all'}\n")
-    print("| stage | median ms | p95 ms |\n|---|---:|---:|")
-    print(f"| camera first call (compile + ray table) | {first_ms:8.0f} | - |")
+    print("| stage | wall median ms | wall p95 ms | CPU median ms | CPU p95 ms |\n|---|---:|---:|---:|---:|")
+    print(f"| camera first call (compile + ray table) | {first_ms:8.0f} | - | - | - |")
     for name, ms in rows:
         print(f"| {name} | {_stats(ms)} |")
-    cam_ms = np.median(rows[0][1])
-    lid_ms = np.median(rows[2][1])
+    cam_ms = np.median([s[0] for s in rows[1][1]])  # bgr8, the simulator's default encoding
+    lid_ms = np.median([s[0] for s in rows[2][1]])
     per_s = 20 * cam_ms + 10 * lid_ms
-    print(f"\nDefault sensor set (20 Hz mono camera + 10 Hz {models[0]}): {per_s:.0f} ms of compute per "
-          f"simulated second -> real-time factor {1000.0 / per_s:.2f}x (medians). Parity spot check: "
-          f"{parity * 100:.1f} % of 400 rays identical to the NumPy reference.")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"\nDefault sensor set (20 Hz bgr8 camera + 10 Hz {models[0]}): {per_s:.0f} ms wall per simulated "
+          f"second -> real-time factor {1000.0 / per_s:.2f}x (medians; load average {load:.1f} on "
+          f"{os.cpu_count()} cores). Parity spot check: {parity * 100:.1f} % of 400 rays identical to the "
+          "NumPy reference.")
 
 
 if __name__ == "__main__":

@@ -4,10 +4,11 @@ r2live_ti, and nothing calls ti.init (the owner of the fields does, through r2li
 Submodules are imported on first use so that `import r2live_ti.kernels` stays cheap:
 - voxel_hash: open-addressing voxel hash + voxel pool (insert, evict, rebuild, kNN)
 - lidar_update: the fused point-to-plane pass, closed-form plane fit, chunked reduction
+- raycast: ray casting for the simulator (helper D1)
 """
 import importlib
 
-__all__ = ["voxel_hash", "lidar_update"]
+__all__ = ["voxel_hash", "lidar_update", "raycast"]
 
 
 def __getattr__(name):

@@ -89,17 +89,14 @@ def sym3_smallest_eig(c00: ti.f64, c01: ti.f64, c02: ti.f64, c11: ti.f64, c12: t
 
 @ti.func
 def fit_patch(ppts: ti.template(), bi, K: ti.template()):
-    """Centroid and covariance (1/K) of the K neighbours (pool*N + slot indices), f64."""
-    n_slots = ppts.shape[1]
+    """Centroid and covariance (1/K) of the K neighbours (pool rows bi), f64."""
     c = ti.Vector([0.0, 0.0, 0.0], ti.f64)
     for r in ti.static(range(K)):
-        pi, j = bi[r] // n_slots, bi[r] % n_slots
-        c += ti.Vector([ti.f64(ppts[pi, j, 0]), ti.f64(ppts[pi, j, 1]), ti.f64(ppts[pi, j, 2])])
+        c += ti.Vector([ti.f64(ppts[bi[r], 0]), ti.f64(ppts[bi[r], 1]), ti.f64(ppts[bi[r], 2])])
     c /= K
     cov = ti.Matrix.zero(ti.f64, 3, 3)
     for r in ti.static(range(K)):
-        pi, j = bi[r] // n_slots, bi[r] % n_slots
-        d = ti.Vector([ti.f64(ppts[pi, j, 0]), ti.f64(ppts[pi, j, 1]), ti.f64(ppts[pi, j, 2])]) - c
+        d = ti.Vector([ti.f64(ppts[bi[r], 0]), ti.f64(ppts[bi[r], 1]), ti.f64(ppts[bi[r], 2])]) - c
         cov += d.outer_product(d)
     cov /= K
     return c, cov
@@ -107,11 +104,9 @@ def fit_patch(ppts: ti.template(), bi, K: ti.template()):
 
 @ti.func
 def plane_max_dist(ppts: ti.template(), bi, c, n, K: ti.template()) -> ti.f64:
-    n_slots = ppts.shape[1]
     dmax = ti.f64(0.0)
     for r in ti.static(range(K)):
-        pi, j = bi[r] // n_slots, bi[r] % n_slots
-        d = ti.Vector([ti.f64(ppts[pi, j, 0]), ti.f64(ppts[pi, j, 1]), ti.f64(ppts[pi, j, 2])]) - c
+        d = ti.Vector([ti.f64(ppts[bi[r], 0]), ti.f64(ppts[bi[r], 1]), ti.f64(ppts[bi[r], 2])]) - c
         dmax = ti.max(dmax, ti.abs(n.dot(d)))
     return dmax
 
@@ -130,13 +125,14 @@ def point_weight(pI, o, R, n, prm: ti.template()) -> ti.f64:
 
 
 @ti.func
-def point_row(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), points: ti.template(), prm: ti.template(), i: ti.i32, tmask: ti.i32,
-              R, t, o, K: ti.template(), NB: ti.template()):
+def point_row(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), points: ti.template(),
+              prm: ti.template(), i: ti.i32, tmask: ti.i32, n_slots: ti.i32, R, t, o,
+              K: ti.template(), NB: ti.template()):
     """(reason, H (6,), e, w, n, d) of point i; reason 0 = inlier, else 1..4 (see R_REJ)."""
     pI = ti.Vector([ti.f64(points[i, 0]), ti.f64(points[i, 1]), ti.f64(points[i, 2])])
     pG = R @ pI + t                                                     # 1. transform
     max_d2 = prm[P_MAXD2]
-    bd, bi = knn_topk(tab, pcount, ppts, tmask, prm[P_VOXEL],
+    bd, bi = knn_topk(tab, pcount, ppts, tmask, n_slots, prm[P_VOXEL],
                       pG[0], pG[1], pG[2], max_d2, K, NB)                # 2. kNN
     reason = 0
     e, w, d = ti.f64(ti.math.nan), ti.f64(0.0), ti.f64(0.0)
@@ -189,9 +185,9 @@ def reduce_partials(partial: ti.template(), result: ti.template(), n_chunks: ti.
 
 
 @ti.kernel
-def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_3,
+def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
                points: nd_f32_2, prm: nd_f64_1, partial: nd_f64_2, result: nd_f64_1, dbg: nd_f64_2,
-               tmask: ti.i32, n_chunks: ti.i32, chunk: ti.i32,
+               tmask: ti.i32, n_slots: ti.i32, n_chunks: ti.i32, chunk: ti.i32,
                K: ti.template(), NB: ti.template(), DEBUG: ti.template()):
     """The fused pass over points (M, 3) at the pose in prm; sums into result (NSLOT,)."""
     m = points.shape[0]
@@ -200,8 +196,8 @@ def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_3,
     for c in range(n_chunks):
         acc = ti.Vector.zero(ti.f64, NSLOT)
         for i in range(c * chunk, ti.min(m, (c + 1) * chunk)):
-            reason, H, e, w, n, d = point_row(tab, pcount, ppts, points, prm, i,
-                                              tmask, R, t, o, K, NB)
+            reason, H, e, w, n, d = point_row(tab, pcount, ppts, points, prm, i, tmask, n_slots,
+                                              R, t, o, K, NB)
             if reason == 0:
                 for s in ti.static(range(21)):                          # 7. reduction
                     acc[R_A + s] += w * H[TRI[s][0]] * H[TRI[s][1]]

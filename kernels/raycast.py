@@ -237,6 +237,26 @@ def _cell_of(p: vec3d, lo: vec3d, hx: ti.f64, hy: ti.f64, hz: ti.f64, nx: ti.i32
 
 
 @ti.func
+def _test_cell(geo: ti.template(), items: ti.template(), k0: ti.i32, k1: ti.i32, o: vec3d, d: vec3d,
+               tmin: ti.f64, best: ti.f64, sid: ti.i32):
+    """Nearest hit among the quads items[k0:k1] closer than `best` (two-sided rectangles)."""
+    for k in range(k0, k1):
+        q = items[k]
+        nrm = _row3(geo, q, 9)
+        den = nrm.dot(d)
+        if ti.abs(den) > 1e-12:
+            t = (geo[q, 14] - nrm.dot(o)) / den
+            if t > tmin and t < best:
+                rel = o + d * t - _row3(geo, q, 0)
+                a = rel.dot(_row3(geo, q, 3))
+                b = rel.dot(_row3(geo, q, 6))
+                if (a >= -EDGE_EPS_M and a <= geo[q, 12] + EDGE_EPS_M
+                        and b >= -EDGE_EPS_M and b <= geo[q, 13] + EDGE_EPS_M):
+                    best, sid = t, q
+    return best, sid
+
+
+@ti.func
 def trace(geo: ti.template(), cell_start: ti.template(), items: ti.template(), skip: ti.template(),
           gridf: ti.template(), gridi: ti.template(), o: vec3d, d: vec3d, tmin: ti.f64, tmax: ti.f64):
     """Nearest hit of the ray o + t d (|d| = 1) with t in (tmin, tmax): returns (t, quad id | -1)."""
@@ -257,8 +277,11 @@ def trace(geo: ti.template(), cell_start: ti.template(), items: ti.template(), s
         sx, tx, dx = _axis_init(o[0], d[0], lo[0], hx, ix)
         sy, ty, dy = _axis_init(o[1], d[1], lo[1], hy, iy)
         sz, tz, dz = _axis_init(o[2], d[2], lo[2], hz, iz)
-        # 3. walk the cells, testing their quads
-        while True:
+        # 3. walk the cells, testing their quads (the step cap only guards against NaN input)
+        max_steps = 4 * (nx + ny + nz) + 64
+        steps = 0
+        while steps < max_steps:
+            steps += 1
             cell = (ix * ny + iy) * nz + iz
             k0, k1 = cell_start[cell], cell_start[cell + 1]
             if k0 == k1 and skip[cell] >= 2:
@@ -271,19 +294,7 @@ def trace(geo: ti.template(), cell_start: ti.template(), items: ti.template(), s
                 sy, ty, dy = _axis_init(o[1], d[1], lo[1], hy, iy)
                 sz, tz, dz = _axis_init(o[2], d[2], lo[2], hz, iz)
                 continue
-            for k in range(k0, k1):
-                q = items[k]
-                nrm = _row3(geo, q, 9)
-                den = nrm.dot(d)
-                if ti.abs(den) > 1e-12:
-                    t = (geo[q, 14] - nrm.dot(o)) / den
-                    if t > tmin and t < best:
-                        rel = o + d * t - _row3(geo, q, 0)
-                        a = rel.dot(_row3(geo, q, 3))
-                        b = rel.dot(_row3(geo, q, 6))
-                        if (a >= -EDGE_EPS_M and a <= geo[q, 12] + EDGE_EPS_M
-                                and b >= -EDGE_EPS_M and b <= geo[q, 13] + EDGE_EPS_M):
-                            best, sid = t, q
+            best, sid = _test_cell(geo, items, k0, k1, o, d, tmin, best, sid)
             t_exit = ti.min(tx, ti.min(ty, tz))
             if best <= t_exit or t_exit >= t_end:
                 break
@@ -355,10 +366,12 @@ def cast_rays(geo: ti.types.ndarray(dtype=ti.f64, ndim=2), texf: ti.types.ndarra
 
 @ti.func
 def _gauss(i: ti.i32, c: ti.i32, seed: ti.i32) -> ti.f32:
-    """Standard normal from the pixel hash (Box-Muller), same as the NumPy reference."""
-    u1 = _hash01(i, c, seed, 11) + 2.9802322e-08
-    u2 = _hash01(i, c, seed, 12)
-    return ti.sqrt(-2.0 * ti.log(u1)) * ti.cos(6.2831855 * u2)
+    """Approximately standard normal noise from the pixel hash: the sum of the hash's four bytes
+    (Irwin-Hall, 4 uniforms), centred and scaled to unit variance; same as the NumPy reference."""
+    h = _mix32((ti.cast(i, ti.u32) * ti.u32(0x8DA6B343)) ^ (ti.cast(c, ti.u32) * ti.u32(0xD8163841))
+               ^ (ti.cast(seed, ti.u32) * ti.u32(0xCB1AB31F)) ^ ti.u32(0x5BD1E995))
+    s = (h & ti.u32(255)) + ((h >> 8) & ti.u32(255)) + ((h >> 16) & ti.u32(255)) + (h >> 24)
+    return (ti.cast(s, ti.f32) - 510.0) * (1.0 / 147.80054)
 
 
 @ti.func

@@ -3,7 +3,8 @@
 Storage (allocated once by its owner, r2live_ti.map.voxel_map.TaichiVoxelMap, as ti.ndarray):
 - table, T slots (a power of two >= 2 x capacity): tab (T, 4) i32 = voxel key (3) and value: the
   voxel's pool index when live, EMPTY (-1) or TOMB (-2); one 16-byte row per probe;
-- pool, C = capacity voxels: pcount (C,) i32, ppts (C, N, 3) f32 points in slot order, pkey (C, 3)
+- pool, C = capacity voxels: pcount (C,) i32, ppts (C * N, 3) f32 points (voxel p owns rows
+  p * N .. p * N + pcount[p] - 1, in slot order), pkey (C, 3)
   i32, palive (C,) i32, pmark (C,) i32 (eviction scratch), pfree (C,) i32 stack of free indices;
 - ctr (numpy i32, CTR_LEN): the counters below, carried between calls by the owner.
 
@@ -115,9 +116,9 @@ def claim_slot(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti
 
 @ti.kernel
 def insert_batch(tab: nd_i32_2, pcount: nd_i32_1,
-                 ppts: nd_f32_3, pkey: nd_i32_2, palive: nd_i32_1, pfree: nd_i32_1,
+                 ppts: nd_f32_2, pkey: nd_i32_2, palive: nd_i32_1, pfree: nd_i32_1,
                  bpts: nd_f32_2, bkeys: nd_i32_2, boffs: nd_i32_1, slot_of: nd_i32_1,
-                 ctr: nd_i32_1, tmask: ti.i32, live_limit: ti.i32, min_d2: ti.f64):
+                 ctr: nd_i32_1, tmask: ti.i32, n_slots: ti.i32, live_limit: ti.i32, min_d2: ti.f64):
     """Insert points grouped by voxel (bkeys ascending, voxel u owns bpts[boffs[u]:boffs[u+1]]).
 
     Step 1 (serial, batch order): find or claim each voxel; a new voxel takes the top pool index
@@ -125,7 +126,6 @@ def insert_batch(tab: nd_i32_2, pcount: nd_i32_1,
     Step 2 (parallel over voxels): append each point unless the voxel is full or the point lies
     closer than sqrt(min_d2) to a point stored in the voxel (first come, first kept).
     """
-    n_slots = ppts.shape[1]
     ctr[C_INSERTED] = 0
     ctr[C_DROPPED] = 0
     ctr[C_NEW] = 0
@@ -155,20 +155,21 @@ def insert_batch(tab: nd_i32_2, pcount: nd_i32_1,
             ti.atomic_add(ctr[C_DROPPED], hi - lo)
         else:
             cnt = pcount[pi]
+            base = pi * n_slots
             added = 0
             for i in range(lo, hi):
                 if cnt < n_slots:
                     px, py, pz = ti.f64(bpts[i, 0]), ti.f64(bpts[i, 1]), ti.f64(bpts[i, 2])
                     keep = 1
                     for j in range(cnt):
-                        dx = ti.f64(ppts[pi, j, 0]) - px
-                        dy = ti.f64(ppts[pi, j, 1]) - py
-                        dz = ti.f64(ppts[pi, j, 2]) - pz
+                        dx = ti.f64(ppts[base + j, 0]) - px
+                        dy = ti.f64(ppts[base + j, 1]) - py
+                        dz = ti.f64(ppts[base + j, 2]) - pz
                         if dx * dx + dy * dy + dz * dz < min_d2:
                             keep = 0
                             break
                     if keep == 1:
-                        ppts[pi, cnt, 0], ppts[pi, cnt, 1], ppts[pi, cnt, 2] = bpts[i, 0], bpts[i, 1], bpts[i, 2]
+                        ppts[base + cnt, 0], ppts[base + cnt, 1], ppts[base + cnt, 2] = bpts[i, 0], bpts[i, 1], bpts[i, 2]
                         cnt += 1
                         added += 1
             pcount[pi] = cnt
@@ -277,65 +278,77 @@ def box_gap2(qx: ti.f64, qy: ti.f64, qz: ti.f64, kx: ti.i32, ky: ti.i32, kz: ti.
 
 
 @ti.func
-def knn_topk(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), tmask: ti.i32, voxel_size_m: ti.f64, qx: ti.f64, qy: ti.f64,
-             qz: ti.f64, max_d2: ti.f64, K: ti.template(), NB: ti.template()):
+def scan_voxel(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), tmask: ti.i32,
+               n_slots: ti.i32, voxel_size_m: ti.f64, qx: ti.f64, qy: ti.f64, qz: ti.f64,
+               kx: ti.i32, ky: ti.i32, kz: ti.i32, ox: ti.i32, oy: ti.i32, oz: ti.i32,
+               max_d2: ti.f64, bd, bi, K: ti.template()):
+    """Merge the points of voxel k + o into the sorted top-K (bd, bi); returns the new pair."""
+    lim = ti.min(bd[K - 1], max_d2)
+    if box_gap2(qx, qy, qz, kx, ky, kz, voxel_size_m, ox, oy, oz) <= lim:
+        pi = find_voxel(tab, tmask, kx + ox, ky + oy, kz + oz)
+        if pi >= 0:
+            base = pi * n_slots
+            for j in range(pcount[pi]):
+                dx = ti.f64(ppts[base + j, 0]) - qx
+                dy = ti.f64(ppts[base + j, 1]) - qy
+                dz = ti.f64(ppts[base + j, 2]) - qz
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < bd[K - 1]:  # stable, branchless insertion: equal distances keep order
+                    idx = base + j
+                    for r in ti.static(range(K - 1, 0, -1)):
+                        up = bd[r - 1] > d2
+                        here = bd[r] > d2
+                        bd[r] = ti.select(up, bd[r - 1], ti.select(here, d2, bd[r]))
+                        bi[r] = ti.select(up, bi[r - 1], ti.select(here, idx, bi[r]))
+                    here0 = bd[0] > d2
+                    bd[0] = ti.select(here0, d2, bd[0])
+                    bi[0] = ti.select(here0, idx, bi[0])
+    return bd, bi
+
+
+@ti.func
+def knn_topk(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), tmask: ti.i32,
+             n_slots: ti.i32, voxel_size_m: ti.f64, qx: ti.f64, qy: ti.f64, qz: ti.f64,
+             max_d2: ti.f64, K: ti.template(), NB: ti.template()):
     """The K nearest stored points to q among its voxel and NB - 1 neighbours (NB = 7 or 27).
 
-    Returns (d2 (K,) f64 ascending, inf-padded; idx (K,) i32 = pool * N + slot, -1 padded).
+    Returns (d2 (K,) f64 ascending, inf-padded; idx (K,) i32 = pool row p * N + slot, -1 padded).
     Exact over that candidate set: a neighbour voxel is skipped only when its box lies farther
     than the current K-th distance or than max_d2 (its points could not change the outcome: the
     caller rejects a point whose K-th neighbour lies beyond max_d2). Ties keep the earlier
     candidate (own voxel first, then the neighbour order of OFFSETS_7 / OFFSETS_27).
     """
-    n_slots = ppts.shape[1]
     bd = ti.Vector([1e300] * K, ti.f64)
     bi = ti.Vector([-1] * K, ti.i32)
     kx = ti.cast(ti.floor(qx / voxel_size_m), ti.i32)
     ky = ti.cast(ti.floor(qy / voxel_size_m), ti.i32)
     kz = ti.cast(ti.floor(qz / voxel_size_m), ti.i32)
-    offsets = ti.Matrix(OFFSETS_7 if ti.static(NB == 7) else OFFSETS_27, ti.i32)
-    for o in range(NB):  # a dynamic loop: unrolling 27 voxels made compiles take minutes
-        ox, oy, oz = offsets[o, 0], offsets[o, 1], offsets[o, 2]
-        lim = ti.min(bd[K - 1], max_d2)
-        if box_gap2(qx, qy, qz, kx, ky, kz, voxel_size_m, ox, oy, oz) <= lim:
-            pi = find_voxel(tab, tmask, kx + ox, ky + oy, kz + oz)
-            if pi >= 0:
-                for j in range(pcount[pi]):
-                    dx = ti.f64(ppts[pi, j, 0]) - qx
-                    dy = ti.f64(ppts[pi, j, 1]) - qy
-                    dz = ti.f64(ppts[pi, j, 2]) - qz
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 < bd[K - 1]:  # stable insertion: equal distances keep their order
-                        idx = pi * n_slots + j
-                        for r in ti.static(range(K - 1, 0, -1)):
-                            if bd[r - 1] > d2:
-                                bd[r] = bd[r - 1]
-                                bi[r] = bi[r - 1]
-                            elif bd[r] > d2:
-                                bd[r] = d2
-                                bi[r] = idx
-                        if bd[0] > d2:
-                            bd[0] = d2
-                            bi[0] = idx
+    if ti.static(NB == 7):
+        for o in ti.static(range(7)):
+            bd, bi = scan_voxel(tab, pcount, ppts, tmask, n_slots, voxel_size_m, qx, qy, qz, kx, ky, kz,
+                                OFFSETS_7[o][0], OFFSETS_7[o][1], OFFSETS_7[o][2], max_d2, bd, bi, K)
+    else:
+        offsets = ti.Matrix(OFFSETS_27, ti.i32)
+        for o in range(27):  # a dynamic loop: unrolling 27 voxels made compiles take minutes
+            bd, bi = scan_voxel(tab, pcount, ppts, tmask, n_slots, voxel_size_m, qx, qy, qz, kx, ky, kz,
+                                offsets[o, 0], offsets[o, 1], offsets[o, 2], max_d2, bd, bi, K)
     return bd, bi
 
 
 @ti.kernel
-def knn_query(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_3,
-              queries: nd_f32_2, out_d: nd_f64_2, out_p: nd_f32_3, tmask: ti.i32,
+def knn_query(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
+              queries: nd_f32_2, out_d: nd_f64_2, out_p: nd_f32_3, tmask: ti.i32, n_slots: ti.i32,
               voxel_size_m: ti.f64, K: ti.template(), NB: ti.template()):
     """kNN of each query: out_d (M, K) distances (m, inf padded), out_p (M, K, 3) (nan padded)."""
-    n_slots = ppts.shape[1]
     for i in range(queries.shape[0]):
-        bd, bi = knn_topk(tab, pcount, ppts, tmask, voxel_size_m,
+        bd, bi = knn_topk(tab, pcount, ppts, tmask, n_slots, voxel_size_m,
                           ti.f64(queries[i, 0]), ti.f64(queries[i, 1]), ti.f64(queries[i, 2]),
                           1e300, K, NB)
         for r in ti.static(range(K)):
             if bi[r] >= 0:
                 out_d[i, r] = ti.sqrt(bd[r])
-                pi, j = bi[r] // n_slots, bi[r] % n_slots
                 for a in ti.static(range(3)):
-                    out_p[i, r, a] = ppts[pi, j, a]
+                    out_p[i, r, a] = ppts[bi[r], a]
             else:
                 out_d[i, r] = ti.math.inf
                 for a in ti.static(range(3)):

@@ -60,6 +60,7 @@ class _Collector:
     def __init__(self, t0_ns: int):
         self.t0_ns = t0_ns
         self.stamps_s: list[float] = []
+        self.stamps_ns: list[int] = []
         self.p_GI: list[np.ndarray] = []
         self.R_GI: list[np.ndarray] = []
         self.cov_pose: list[np.ndarray | None] = []
@@ -70,6 +71,7 @@ class _Collector:
         if type(event).__name__ != "FrameProcessed":
             return
         self.stamps_s.append(float(event.stamp_s))
+        self.stamps_ns.append(int(event.stamp_ns))
         self.p_GI.append(np.asarray(event.p_GI, float).copy())
         self.R_GI.append(np.asarray(event.R_GI, float).copy())
         self.cov_pose.append(getattr(event, "cov_pose", None))
@@ -161,6 +163,8 @@ class _RunState:
                 break
             self._feed(rec)
             self.last_stamp_s = t_s
+        if not stop.is_set() and hasattr(self.est, "finish"):
+            self.est.finish()  # scans still waiting for IMU at the end of the data
             now = time.perf_counter()
             if on_progress is not None and now - last_cb > 0.25:
                 last_cb = now
@@ -221,10 +225,10 @@ def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, 
     from .geometry import rot_to_quat_xyzw  # noqa: PLC0415
 
     col = st.collector or _Collector(0)
-    t0_ns = st.t0_ns or 0
-    stamps = np.array(col.stamps_s, float) + t0_ns * 1e-9
+    stamps_ns = np.array(col.stamps_ns, np.int64)
     quats = np.array([rot_to_quat_xyzw(R) for R in col.R_GI]).reshape(-1, 4)
-    traj = Trajectory(stamps_s=stamps, p=np.array(col.p_GI, float).reshape(-1, 3), quat_xyzw=quats)
+    traj = Trajectory(stamps_s=stamps_ns * 1e-9, p=np.array(col.p_GI, float).reshape(-1, 3), quat_xyzw=quats,
+                      stamps_ns=stamps_ns)
     files = {}
     writers = {"tum": (write_tum, "trajectory.tum"), "kitti": (write_kitti, "trajectory.kitti"),
                "euroc": (write_euroc_csv, "trajectory.euroc.csv")}

@@ -261,5 +261,9 @@ def test_empty_inputs(ti_cpu):
         assert ne.n_inliers == 0 and ne.n_queried == 0 and not ne.A.any()
         ne = m.lidar_normal_equations(np.ones((10, 3), np.float32), np.eye(3), np.zeros(3))
         assert ne.n_inliers == 0 and ne.rejected["few_neighbours"] == 10
+        m.insert(room_scene(np.random.default_rng(18), 5000), np.zeros(3))
+        bad = np.array([[np.nan, 0.0, 0.0], [np.inf, 1.0, 1.0], [1e12, 0.0, 0.0]], np.float32)
+        ne = m.lidar_normal_equations(bad, np.eye(3), np.zeros(3), debug=True)
+        assert ne.n_inliers == 0 and ne.rejected["few_neighbours"] == 3 and not ne.valid.any()
         with pytest.raises(ValueError, match="shape"):
             m.lidar_normal_equations(np.ones((10, 2), np.float32), np.eye(3), np.zeros(3))

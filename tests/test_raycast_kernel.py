@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from r2live_ti.errors import ConfigError
 from r2live_ti.sim import textures as tx
 from r2live_ti.sim.raycast import RayCaster, Shading, cast_reference, render_reference
 from r2live_ti.sim.world import Material, WorldBuilder, build_world
@@ -137,3 +138,15 @@ def test_render_kernel_matches_reference(ti_cpu, colour):
     diff = np.abs(got.astype(int) - ref.astype(int))
     assert diff.max() <= 2 and (diff > 0).mean() < 0.01  # f32 rounding at .5 boundaries only
     assert got.std() > 10  # a textured view, not a flat image
+
+
+def test_bad_rays_are_misses_not_hangs(building):
+    w, rc = building
+    o = np.array([[5.0, 5.0, 1.4], [np.nan, 5.0, 1.4], [5.0, 5.0, 1.4], [5.0, 5.0, 1.4]])
+    d = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [np.inf, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    h = rc.cast(o, d)
+    assert h.hit.tolist() == [True, False, False, False]
+    assert np.all(np.isinf(h.t_m[1:])) and np.all(h.rgb[1:] == 0)
+    with pytest.raises(ConfigError, match="finite"):
+        rc.render(rc.ray_table("one-ray", np.array([[0.0, 0.0, 1.0]])), np.full((3, 3), np.nan),
+                  np.zeros(3), Shading(), seed=0)

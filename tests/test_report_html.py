@@ -127,6 +127,10 @@ def test_minimal_folder_and_missing_report(tmp_path):
     (d / "report.json").write_text(json.dumps({"dataset": "x", "counts": {"frames": 0}}))
     page = write_report_html(d).read_text()
     assert "<h2>Summary</h2>" in page and _table_value(page, "counts.frames") == "0"
+    assert not _images(page) and "No trajectory.tum poses" in page  # nothing to draw: no empty pictures
+    (d / "trajectory.tum").write_text("# empty\n1.0 0 0 0 0 0 0 1\ngarbage line\n2.0 1 1 0 0 0 0 1\n")
+    imgs = _images(write_report_html(d).read_text())
+    assert len(imgs) == 1 and imgs[0].std() > 10  # two good poses drawn, the garbage line skipped
     (d / "report.json").write_text("{broken")
     with pytest.raises(DatasetError, match="not valid JSON"):
         write_report_html(d)

@@ -33,6 +33,16 @@ def test_uniform_bspline_matches_scipy_values_and_derivatives():
         np.testing.assert_allclose(spl(x, nu), ref(x, nu), atol=1e-10 * scale)
 
 
+def test_sorted_and_shuffled_queries_agree():
+    """Sorted queries take the per-segment fast path; any order must give the same values."""
+    rng = np.random.default_rng(2)
+    spl = UniformBSpline(0.0, 0.025, rng.normal(size=(60, 6)))
+    x = np.sort(rng.uniform(spl.t_min_s, spl.t_max_s, 5000))
+    perm = rng.permutation(x.size)
+    for nu in range(3):
+        np.testing.assert_allclose(spl(x[perm], nu), spl(x, nu)[perm], rtol=0, atol=1e-12 * 40.0 ** nu)
+
+
 def test_from_function_reproduces_affine_functions_exactly():
     f = lambda t: np.stack([2.0 * t - 1.0, np.full_like(t, 3.5)], -1)  # noqa: E731
     spl = UniformBSpline.from_function(f, 0.0, 4.0, 0.1)

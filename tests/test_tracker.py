@@ -12,7 +12,7 @@ import pytest
 from r2live_ti.config import CameraConfig
 from r2live_ti.errors import CalibrationError, DatasetError
 from r2live_ti.estimator.vision.camera_model import CameraModel
-from r2live_ti.estimator.vision.tracker import FeatureTracker, klt_match, to_gray
+from r2live_ti.estimator.vision.tracker import FeatureTracker, klt_match, ransac_inliers, to_gray
 from r2live_ti.geometry import exp_so3
 
 EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc_v1_01_micro"
@@ -104,23 +104,32 @@ def test_keyframes_follow_the_parallax_rule(big_texture):
     assert [static.track(0.05 * k, img).is_keyframe for k in range(5)] == [True, False, False, False, False]
 
 
-def test_ransac_rejects_an_independently_moving_patch():
-    """Background: uniform shift = camera translation over a fronto-parallel plane (epipolar lines
-    horizontal); a patch moving vertically violates the epipolar constraint."""
-    tr = FeatureTracker(PINHOLE, CameraConfig(max_features=200, min_feature_dist_px=15.0))
-    a = band_limited(3)
-    f0 = tr.track(0.0, a)
-    b = band_limited(3, 2.0, 0.0)
-    y0, y1, x0, x1 = 150, 350, 200, 420
-    b[y0:y1, x0:x1] = band_limited(3, 0.0, 6.0)[y0:y1, x0:x1]
-    f1 = tr.track(0.05, b)
-    in_patch = (f0.px[:, 0] > x0 + 15) & (f0.px[:, 0] < x1 - 15) & (f0.px[:, 1] > y0 + 15) & (f0.px[:, 1] < y1 - 25)
-    patch_ids = f0.ids[in_patch]
-    assert len(patch_ids) >= 10
-    survived = np.isin(patch_ids, f1.ids[~f1.is_new])
-    assert survived.sum() <= 1 and f1.counts["lost_ransac"] >= 0.8 * len(patch_ids)
-    p0, p1 = _flow(f0, f1)
-    np.testing.assert_allclose(np.median(p1 - p0, axis=0), [2.0, 0.0], atol=0.02)
+def test_ransac_rejects_correspondences_off_their_epipolar_lines():
+    """A rigid scene seen from two poses (general depths, rotation + translation, 0.3 px noise) with
+    20 % of the matches displaced by 5..20 px: outliers whose true epipolar distance exceeds 3 px
+    are rejected and the inliers kept (threshold 1 px)."""
+    rng = np.random.default_rng(11)
+    n = 300
+    P = np.column_stack([rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(3, 15, n)])
+    R = exp_so3(np.array([0.02, -0.05, 0.01]))
+    t = np.array([0.3, 0.05, 0.1])
+    P1 = (P - t) @ R                                    # x_1 = R^T (x_0 - t)
+    px0, px1 = PINHOLE.project(P), PINHOLE.project(P1)
+    px0 += rng.normal(0, 0.3, px0.shape)
+    px1 += rng.normal(0, 0.3, px1.shape)
+    out = rng.random(n) < 0.2
+    ang = rng.uniform(0, 2 * np.pi, n)
+    px1[out] += (rng.uniform(5, 20, n) * np.stack([np.cos(ang), np.sin(ang)]))[:, out].T
+    xy0, xy1 = PINHOLE.pixel_to_normalized(px0), PINHOLE.pixel_to_normalized(px1)
+    E = np.cross(np.eye(3), t) @ R                      # x_0^T E x_1 = 0
+    h0, h1 = np.column_stack([xy0, np.ones(n)]), np.column_stack([xy1, np.ones(n)])
+    line = h0 @ E                                       # epipolar line of x_0 in image 1
+    dist = np.abs(np.sum(line * h1, axis=1)) / np.linalg.norm(line[:, :2], axis=1) * 430.0
+    inl = ransac_inliers(xy0, xy1, 1.0 / 430.0)
+    far = out & (dist > 3.0)
+    assert far.sum() >= 30
+    assert inl[far].mean() <= 0.05 and inl[~out].mean() >= 0.95
+    assert ransac_inliers(xy0, xy0 + 1e-5, 1.0 / 430.0).all()          # no motion: nothing to test
 
 
 def test_rotation_prior_keeps_tracks_through_a_fast_turn(big_texture):
@@ -198,9 +207,14 @@ def test_euroc_cam0_tracks_are_long_and_consistent(euroc_tracks):
     lengths = np.array(list(life.values()))
     assert np.median(lengths) >= 0.9 * len(frames)
     assert np.mean([len(f) for f in frames]) >= 140
-    # static camera: a track drifts by far less than a pixel over the whole sequence
+    # the motion is (almost) a pure rotation: the best-fit rotation between the first and last
+    # frames' bearings explains the tracks to a fraction of a pixel (no drift, no outliers)
     p0, p1 = _flow(frames[0], frames[-1])
-    assert len(p0) >= 120 and np.median(np.linalg.norm(p1 - p0, axis=1)) < 1.0
+    a, b = cam.unproject(p0), cam.unproject(p1)
+    U, _, Vt = np.linalg.svd(b.T @ a)
+    R_fit = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    resid = np.linalg.norm(cam.project(a @ R_fit.T) - p1, axis=1)
+    assert len(p0) >= 120 and np.median(resid) < 0.3 and np.percentile(resid, 90) < 0.6
     assert sum(f.is_keyframe for f in frames) <= 3
     for f in frames:
         assert {"detect", "klt", "ransac", "total"} <= set(f.timings_ms)

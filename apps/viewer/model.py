@@ -215,7 +215,7 @@ class Playback:
     def index(self) -> int:
         if self.t_s.size == 0:
             return -1
-        return int(max(0, np.searchsorted(self.t_s, self.t + 1e-9, side="right") - 1))
+        return int(max(0, np.searchsorted(self.t_s, self.t + 1e-6, side="right") - 1))
 
     def play(self) -> None:
         if self.t >= self.end:

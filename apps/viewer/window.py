@@ -28,6 +28,7 @@ TRAJECTORY_RGB = (1.0, 0.55, 0.05)
 _MAX_DELTA_CHUNKS = 24
 _LIVE_REFRESH_S = 0.15
 _SHOT_TIMEOUT_S = 30.0
+_EXTRA_REDRAWS = 6
 
 
 def exit_process(code: int) -> None:
@@ -55,6 +56,7 @@ class ViewerWindow:
         self.screenshot, self.exit_after_s = screenshot, exit_after_s
         self._t_open = time.monotonic()
         self._ticks = 0
+        self._redraws_left = _EXTRA_REDRAWS
         self._shot_state = "none" if screenshot is None else "pending"  # pending -> requested -> done
         self._ready = False  # subclasses set it when the scene shows what a screenshot should show
         self._view_fitted = False
@@ -207,6 +209,9 @@ class ViewerWindow:
                     and self._shot_state in ("none", "done"):
                 exit_process(0)
             if changed:
+                self._redraws_left = _EXTRA_REDRAWS
+            if self._redraws_left > 0:  # swapchains present a few frames late (seen on Xvfb):
+                self._redraws_left -= 1  # keep drawing so the latest state reaches the screen
                 self.window.post_redraw()
             return changed
         except Exception:  # noqa: BLE001 - a GUI callback must not leave a half-dead window
@@ -322,6 +327,8 @@ class ResultsWindow(ViewerWindow):
         self._refresh()
 
     def _on_seek(self, v: float) -> None:
+        if abs(v - self.playback.t) < 1e-3:  # the echo of a programmatic slider update
+            return
         self.playback.pause()
         self.playback.seek(v)
         self._refresh()
@@ -413,6 +420,7 @@ class LiveWindow(ViewerWindow):
         with self._lock:
             msgs = list(self._inbox)
             self._inbox.clear()
+        if os.environ.get('R2V_DEBUG'): log.warning('DEBUG tick %d msgs %d', self._ticks, len(msgs))
         for m in msgs:
             self._apply(m)
         if self._eof and not self.finished:  # the parent closed the stream without "finished"

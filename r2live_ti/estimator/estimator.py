@@ -25,6 +25,7 @@ Camera seam: `feed_image` counts frames and returns; a camera measurement model 
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections import deque
@@ -33,7 +34,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..config import Config
+from ..config import Config, ImuConfig
 from ..errors import CalibrationError, EstimatorError
 from ..types import CameraFrame, ImuSample, LidarScan
 from .deskew import cap_indices, deskew_points, transform_points, voxel_downsample_indices
@@ -90,6 +91,27 @@ def _rigid(T, name: str) -> tuple[np.ndarray, np.ndarray]:
     return U @ Vt, M[:3, 3].copy()
 
 
+_IMU_NOISE_KEYS = ("gyro_noise_density", "accel_noise_density", "gyro_random_walk", "accel_random_walk", "rate_hz")
+
+
+def _imu_config(cfg, calib_imu) -> "ImuConfig":
+    """The recording's IMU noise model (calibration["imu"], SI units) takes precedence over the
+    config's defaults; invalid entries raise CalibrationError."""
+    if not isinstance(calib_imu, dict):
+        return cfg
+    changes = {}
+    for k in _IMU_NOISE_KEYS:
+        if k in calib_imu and calib_imu[k] is not None:
+            v = float(calib_imu[k])
+            if not np.isfinite(v) or v < 0.0 or (k == "rate_hz" and v <= 0.0):
+                raise CalibrationError(f"calibration imu.{k} = {calib_imu[k]!r} is not a valid value; fix the "
+                                       "recording's calibration or remove the key to use the config")
+            changes[k] = v
+    if changes:
+        log.info("IMU noise model from the recording's calibration: %s", changes)
+    return dataclasses.replace(cfg, **changes)
+
+
 @dataclass
 class _Counters:
     scans_in: int = 0
@@ -116,13 +138,14 @@ class Estimator:
         if "gravity_m_s2" in calib:
             log.info("calibration gravity %.4f m/s^2 (config imu.gravity_m_s2 = %.4f is used)",
                      float(calib["gravity_m_s2"]), config.imu.gravity_m_s2)
+        self.imu_cfg = _imu_config(config.imu, calib.get("imu"))
         self.t0_ns = t0_ns
         self.fs: FilterState | None = None
-        self.init = StaticInitializer(config.imu)
-        self.prop = ImuPropagator(config.imu)
+        self.init = StaticInitializer(self.imu_cfg)
+        self.prop = ImuPropagator(self.imu_cfg)
         self.counters = _Counters()
         self._pending: deque[LidarScan] = deque()
-        self._steps: deque = deque(maxlen=int(2.0 * config.imu.rate_hz) + 64)
+        self._steps: deque = deque(maxlen=int(2.0 * self.imu_cfg.rate_hz) + 64)
         self._subs: list[Callable] = []
         self._map_built = False
         self._last_imu_ns: int | None = None
@@ -198,7 +221,7 @@ class Estimator:
         """Process scans still waiting for IMU when the data ends (short extrapolation only)."""
         while self._pending and self.fs is not None:
             scan = self._pending[0]
-            if self._t(scan.end_stamp_ns) - self.fs.nav.t_s > self.cfg.imu.max_gap_s:
+            if self._t(scan.end_stamp_ns) - self.fs.nav.t_s > self.imu_cfg.max_gap_s:
                 self._pending.popleft()
                 self.counters.scans_dropped_at_end += 1
                 continue
@@ -316,10 +339,22 @@ class Estimator:
 
     def _update_models(self, pts_I: np.ndarray) -> list:
         """The measurement models of this frame (camera models will join here)."""
-        lc = self.cfg.lidar
+        lc, f = self.cfg.lidar, self.cfg.filter
         sel = cap_indices(pts_I.shape[0], lc.max_points_per_update)
-        return [LidarPlaneModel(self.map, pts_I[sel].astype(np.float32), self.cfg.filter.min_lidar_inliers,
-                                origin_I=self.p_IL)]
+        pts = pts_I[sel]
+        return [LidarPlaneModel(self.map, pts.astype(np.float32), f.min_lidar_inliers, origin_I=self.p_IL,
+                                noise_scale=f.lidar_noise_scale, gate_m=self._gate(pts))]
+
+    def _gate(self, pts_I: np.ndarray) -> float | None:
+        """Adaptive residual gate from the prior: k * sqrt(s_r^2 + s_p^2 + (range * s_rot)^2)."""
+        f, lc = self.cfg.filter, self.cfg.lidar
+        if f.lidar_gate_sigmas <= 0.0 or pts_I.shape[0] == 0:
+            return None
+        s_p2 = float(np.linalg.eigvalsh(self.fs.block("p_GI"))[-1])
+        s_r2 = float(np.linalg.eigvalsh(self.fs.block("r_GI"))[-1])
+        rng = float(np.median(np.linalg.norm(pts_I, axis=1)))
+        g = f.lidar_gate_sigmas * np.sqrt(lc.range_noise_m ** 2 + s_p2 + rng * rng * s_r2)
+        return float(np.clip(g, f.lidar_gate_min_m, lc.max_residual_m))
 
     def _update(self, pts_I: np.ndarray, health: dict) -> UpdateResult:
         f = self.cfg.filter
@@ -328,7 +363,8 @@ class Estimator:
         lid = models[0]
         health.update(iterations=res.iterations, converged=res.converged, dx_max=res.dx_max,
                       updated=res.updated, too_few_correspondences=bool(lid.too_few or not res.updated),
-                      n_queried=int(lid.points_I.shape[0]))
+                      n_queried=int(lid.points_I.shape[0]), gate_m=lid.gate_m if lid.gate_m is not None
+                      else self.cfg.lidar.max_residual_m)
         raw = lid.last_raw
         health["n_inliers"] = int(raw.n_inliers) if raw is not None else 0
         if not res.updated:

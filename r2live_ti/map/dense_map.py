@@ -559,7 +559,8 @@ class DenseMap:
             return None
         edge = self.tile_m / vc
         if abs(edge - voxel_m) > 1e-9 * voxel_m:
-            log.info("dense map export: voxel %.4f m snapped to %.4f m so that it divides the %.2f m tile", voxel_m, edge, self.tile_m)
+            log.info("dense map export: voxel %.4f m snapped to %.4f m so that it divides the %.2f m tile",
+                     voxel_m, edge, self.tile_m)
         return vc, edge
 
     def effective_voxel_m(self, voxel_m: float | None = None) -> float:

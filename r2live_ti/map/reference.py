@@ -250,8 +250,9 @@ class NumpyVoxelMap:
         out = empty_normal_equations(m)
         if m == 0:
             return out
-        rows = [point_to_plane_rows(self, pts_I[s:s + _QUERY_CHUNK], R, t, o_I, prm)
-                for s in range(0, m, _QUERY_CHUNK)]
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # non-finite points are rejected
+            rows = [point_to_plane_rows(self, pts_I[s:s + _QUERY_CHUNK], R, t, o_I, prm)
+                    for s in range(0, m, _QUERY_CHUNK)]
         cat = {key: np.concatenate([r[key] for r in rows]) for key in rows[0]}
         v = cat["valid"]
         H, e, w = cat["H"][v], cat["e"][v], cat["w"][v]

@@ -147,7 +147,7 @@ class TaichiVoxelMap:
         self._gpu = runtime.current_arch() != "cpu"
         i32, f32, f64 = ti.i32, ti.f32, ti.f64
         self._tab = ti.ndarray(i32, (T, 4))
-        self._pcount, self._ppts, self._pkey = (ti.ndarray(i32, (C,)), ti.ndarray(f32, (C, N, 3)),
+        self._pcount, self._ppts, self._pkey = (ti.ndarray(i32, (C,)), ti.ndarray(f32, (C * N, 3)),
                                                 ti.ndarray(i32, (C, 3)))
         self._palive, self._pmark, self._pfree = (ti.ndarray(i32, (C,)), ti.ndarray(i32, (C,)),
                                                   ti.ndarray(i32, (C,)))
@@ -198,7 +198,7 @@ class TaichiVoxelMap:
         if not with_points:
             return packed[order], None, None
         cnt = self._pcount.to_numpy()[alive][order]
-        pts = self._ppts.to_numpy()[alive][order]
+        pts = self._ppts.to_numpy().reshape(self.capacity, self.n_slots, 3)[alive][order]
         return packed[order], cnt, pts
 
     def points(self) -> np.ndarray:
@@ -234,7 +234,7 @@ class TaichiVoxelMap:
         slot_of = np.empty(n_batch, np.int32)
         vh.insert_batch(*self._table(), self._pcount, self._ppts, self._pkey, self._palive, self._pfree,
                         batch.points, batch.keys, batch.offsets, slot_of, self._ctr, self._tmask,
-                        hard_limit(self.capacity), float(self.map_cfg.insert_min_dist_m) ** 2)
+                        self.n_slots, hard_limit(self.capacity), float(self.map_cfg.insert_min_dist_m) ** 2)
         self._sync()
         inserted = int(self._ctr[vh.C_INSERTED])
         self.stats["inserted"] += inserted
@@ -281,7 +281,7 @@ class TaichiVoxelMap:
         dist, pts = np.empty((len(q), k)), np.empty((len(q), k, 3), np.float32)
         if len(q):
             self._vh.knn_query(*self._table(), self._pcount, self._ppts, q, dist, pts, self._tmask,
-                               self.params.voxel_size_m, k, self.params.neighbours)
+                               self.n_slots, self.params.voxel_size_m, k, self.params.neighbours)
             self._sync()
         return dist, pts
 
@@ -320,7 +320,7 @@ class TaichiVoxelMap:
         sorted_pts, perm = self._voxel_order(pts)
         dbg = np.full((m, lu.DBG_LEN), np.nan) if debug else self._dummy_dbg
         lu.lidar_pass(*self._table(), self._pcount, self._ppts, sorted_pts, self._fill_prm(R, t, o, prm),
-                      self._partial, self._result, dbg, self._tmask, n_chunks, chunk,
+                      self._partial, self._result, dbg, self._tmask, self.n_slots, n_chunks, chunk,
                       prm.k, prm.neighbours, bool(debug))
         self._sync()
         out = unpack_result(self._result, m)

@@ -43,14 +43,12 @@ class CameraModel:
     p1: float = 1.0e-4
     p2: float = -2.0e-4
     max_range_m: float = 200.0
-    shading: Shading = Shading()
+    shading: Shading = Shading()  # photometry; its pixel_angle_rad is replaced by 1 / max(fx, fy)
 
     def __post_init__(self):
         if self.width <= 0 or self.height <= 0 or self.fx <= 0 or self.fy <= 0:
             raise ConfigError(f"camera: width/height/fx/fy must be positive, got {self.width}x{self.height}, "
                               f"fx={self.fx}, fy={self.fy}")
-        if self.shading.pixel_angle_rad == Shading().pixel_angle_rad:
-            object.__setattr__(self, "shading", replace(self.shading, pixel_angle_rad=1.0 / max(self.fx, self.fy)))
 
     # 1. calibration ------------------------------------------------------------------------
     @property
@@ -147,7 +145,8 @@ class CameraModel:
         if encoding not in ("mono8", "bgr8"):
             raise ConfigError(f"camera encoding must be mono8 or bgr8, got {encoding!r}")
         seed = int(rng.integers(0, 2**31 - 1))
-        sh = replace(self.shading, exposure=float(self.shading.exposure * exposure))
+        sh = replace(self.shading, exposure=float(self.shading.exposure * exposure),
+                     pixel_angle_rad=1.0 / max(self.fx, self.fy))  # texture footprint of one pixel
         if not noise:
             sh = replace(sh, read_sigma_dn=0.0, shot_gain=0.0)
         key = ("pinhole", self.width, self.height, self.fx, self.fy, self.cx, self.cy,

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import RuntimeBackendError
+from ..errors import ConfigError, RuntimeBackendError
 from . import textures as tx
 from .world import World
 
@@ -157,6 +157,8 @@ class RayCaster:
         if runtime.current_arch() is None:
             raise RuntimeBackendError("Taichi is not initialised; call r2live_ti.runtime.init(arch) "
                                       "before creating a RayCaster")
+        if world.num_surfaces == 0:
+            raise ConfigError(f"world {world.name!r} has no surfaces to ray cast")
         import taichi as ti  # noqa: PLC0415
 
         from r2live_ti.kernels import raycast as k  # noqa: PLC0415
@@ -183,7 +185,10 @@ class RayCaster:
              footprint_rad: float = 0.0) -> RayHits:
         """Nearest hits of rays origins + t * unit(directions), t in (min_range_m, max_range_m)."""
         d = _unit_rows(directions)
-        o = np.ascontiguousarray(np.broadcast_to(np.asarray(origins, np.float64).reshape(-1, 3), d.shape))
+        o = np.array(np.broadcast_to(np.asarray(origins, np.float64).reshape(-1, 3), d.shape))
+        bad = ~(np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (np.abs(d).sum(axis=1) > 0))
+        if bad.any():  # non-finite or zero rays: cast harmlessly from far above, report as misses
+            o[bad], d[bad] = (0.0, 0.0, 1e12), (0.0, 0.0, 1.0)
         n = d.shape[0]
         t = np.empty(n, np.float64)
         sid = np.empty(n, np.int32)
@@ -192,6 +197,9 @@ class RayCaster:
         if n:
             self._k.cast_rays(*self._data, o, d, float(min_range_m), float(max_range_m),
                               float(footprint_rad), t, sid, rgb, cos)
+        sid[bad] = -1
+        rgb[bad] = 0.0
+        cos[bad] = 0.0
         t[sid < 0] = np.inf
         return RayHits(t, sid, rgb, tx.luminance(rgb), cos)
 
@@ -209,6 +217,9 @@ class RayCaster:
                max_range_m: float = 200.0) -> np.ndarray:
         """Fused camera pass: uint8 (P,) mono or (P * 3,) BGR for the rays of `table`."""
         pose = np.concatenate([np.asarray(R_GC, np.float64).reshape(9), np.asarray(p_GC, np.float64).reshape(3)])
+        if not np.all(np.isfinite(pose)):
+            raise ConfigError(f"camera pose must be finite, got R_GC={np.asarray(R_GC).tolist()}, "
+                              f"p_GC={np.asarray(p_GC).tolist()}")
         out = np.empty(table.shape[0] * (3 if colour else 1), np.uint8)
         self._k.render_pinhole(*self._data, table, pose, shading.as_array(), float(max_range_m),
                                int(np.int64(seed) & 0x7FFFFFFF), bool(colour), out)
@@ -273,10 +284,13 @@ def cast_reference(world: World, origins, directions, max_range_m: float = 100.0
 
 
 def gauss_reference(i: np.ndarray, c: int, seed: int) -> np.ndarray:
-    """Per-pixel standard normal of the camera kernel (Box-Muller on the texture hash)."""
-    u1 = tx.hash01(i, c, seed, 11) + np.float32(2.9802322e-08)
-    u2 = tx.hash01(i, c, seed, 12)
-    return (np.sqrt(np.float32(-2.0) * np.log(u1)) * np.cos(np.float32(6.2831855) * u2)).astype(np.float32)
+    """Per-pixel noise of the camera kernel: the four bytes of a hash summed (Irwin-Hall with 4
+    uniforms), centred and scaled to unit variance (std of one byte = sqrt((256^2 - 1) / 12))."""
+    h = tx.mix32((tx._u32(i) * tx._P_X) ^ (tx._u32(c) * tx._P_Y) ^ (tx._u32(seed) * tx._P_S)
+                 ^ np.uint32(0x5BD1E995))
+    m = np.uint32(255)
+    s = (h & m) + ((h >> np.uint32(8)) & m) + ((h >> np.uint32(16)) & m) + (h >> np.uint32(24))
+    return ((s.astype(np.float32) - np.float32(510.0)) * np.float32(1.0 / 147.80054)).astype(np.float32)
 
 
 def render_reference(world: World, rays_C, R_GC, p_GC, shading: Shading, seed: int, *,

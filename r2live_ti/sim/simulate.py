@@ -5,7 +5,7 @@ Output (ROS2 CDR, readable by plain `mcap` + `mcap_ros2` and by r2live_ti's MCAP
 | topic                        | type                          | rate   | content                          |
 |------------------------------|-------------------------------|--------|----------------------------------|
 | /imu                         | sensor_msgs/msg/Imu           | 200 Hz | gyro rad/s, accel m/s^2 (frame I) |
-| /lidar                       | sensor_msgs/msg/PointCloud2   | 10 Hz  | x y z intensity f32, t u32 ns after the header stamp (scan start), ring u16 for spinning LiDARs; LiDAR frame |
+| /lidar                       | sensor_msgs/msg/PointCloud2   | 10 Hz  | x y z intensity f32, t u32 ns after the header stamp (= sweep start), ring u16 (laser line; Avia: channel 0-5); LiDAR frame L |
 | /camera/image                | sensor_msgs/msg/Image         | 20 Hz  | bgr8/mono8 640x512               |
 | /camera/image/compressed     | sensor_msgs/msg/CompressedImage | 20 Hz | instead of the above with compressed_images=True (JPEG q95) |
 | /ground_truth                | nav_msgs/msg/Odometry         | 200 Hz | pose of I in G; twist in the body frame I (ROS child-frame convention): linear = R_GI^T v_G, angular = omega_I |

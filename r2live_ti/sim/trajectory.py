@@ -122,12 +122,29 @@ class UniformBSpline:
         u = (x - seg)[:, None]
         if nu > d:
             return np.zeros((t.size, self.ctrl.shape[1]))
-        C = np.take(self._poly, seg, axis=0)  # (M, powers, D)
         scale = [math.perm(p, nu) / self.dt_s ** nu for p in range(d + 1)]
+        if t.size > 64 and np.all(seg[1:] >= seg[:-1]):
+            return self._eval_runs(seg, u, nu, scale)  # sorted times (a LiDAR sweep): few segments
+        C = np.take(self._poly, seg, axis=0)  # (M, powers, D)
         out = C[:, d] * scale[d]  # Horner over the powers of u
         for p in range(d - 1, nu - 1, -1):
             out *= u
             out += C[:, p] * scale[p]
+        return out
+
+    def _eval_runs(self, seg, u, nu, scale) -> np.ndarray:
+        """Horner per run of equal segment index (no per-point gather of coefficients)."""
+        d = self.degree
+        starts = np.r_[0, np.flatnonzero(seg[1:] != seg[:-1]) + 1, seg.size]
+        out = np.empty((seg.size, self.ctrl.shape[1]))
+        for a, b in zip(starts[:-1], starts[1:]):
+            c = self._poly[seg[a]]
+            o = np.broadcast_to(c[d] * scale[d], (b - a, c.shape[1])).copy()
+            ua = u[a:b]
+            for p in range(d - 1, nu - 1, -1):
+                o *= ua
+                o += c[p] * scale[p]
+            out[a:b] = o
         return out
 
 
@@ -391,7 +408,9 @@ class Trajectory:
 
         def pose_fn(times_s):
             R_GI, p_GI = self.pose(times_s)
-            return R_GI @ R_IS, p_GI + R_GI @ p_IS
+            m = R_GI.shape[0]
+            flat = R_GI.reshape(3 * m, 3)  # one GEMM instead of m tiny products
+            return (flat @ R_IS).reshape(m, 3, 3), p_GI + (flat @ p_IS).reshape(m, 3)
 
         return pose_fn
 

@@ -41,17 +41,28 @@ class LidarPlaneModel:
     name = "lidar"
 
     def __init__(self, lidar_map: LidarMap, points_I: np.ndarray, min_inliers: int = 20,
-                 origin_I: np.ndarray | None = None):
+                 origin_I: np.ndarray | None = None, noise_scale: float = 1.0,
+                 gate_m: float | None = None):
         self.map = lidar_map
         self.points_I = np.ascontiguousarray(points_I, dtype=np.float32)
         self.min_inliers = int(min_inliers)
+        self.noise_scale = float(noise_scale)
         self._kw = {} if origin_I is None else {"origin_I": np.asarray(origin_I, np.float64)}
+        if gate_m is not None and hasattr(lidar_map, "params"):
+            # a tighter outlier gate for this scan (the map's params keep their other values)
+            self._kw["params"] = lidar_map.params.replace(max_residual_m=float(gate_m))
+        self.gate_m = gate_m
         self.calls = 0
         self.last_raw = None
         self.too_few = False
 
     def normal_equations(self, state: NavState) -> NormalEquations | None:
-        """One fused map pass at `state`'s pose (eq. 12-15); None when too few inliers."""
+        """One fused map pass at `state`'s pose (eq. 12-15); None when too few inliers.
+
+        The map's weights are 1/sigma^2 of eq. (15); `noise_scale` multiplies every variance
+        (A, b and the squared sum are divided by it) to account for the map-plane uncertainty
+        that eq. (15) leaves out.
+        """
         self.calls += 1
         raw = self.map.lidar_normal_equations(self.points_I, state.R_GI, state.p_GI, **self._kw)
         self.last_raw = raw
@@ -60,8 +71,9 @@ class LidarPlaneModel:
             self.too_few = True
             return None
         self.too_few = False
-        return NormalEquations(A=np.asarray(raw.A, np.float64), b=np.asarray(raw.b, np.float64),
-                               cols=POSE_COLS, n=n, sq_sum=float(raw.sq_sum), name=self.name,
+        s = 1.0 / self.noise_scale
+        return NormalEquations(A=s * np.asarray(raw.A, np.float64), b=s * np.asarray(raw.b, np.float64),
+                               cols=POSE_COLS, n=n, sq_sum=s * float(raw.sq_sum), name=self.name,
                                info={"n_queried": int(getattr(raw, "n_queried", self.points_I.shape[0]))})
 
 

@@ -37,7 +37,7 @@ from .camera_model import CameraModel
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FeatureTracker", "TrackFrame", "to_gray", "klt_match"]
+__all__ = ["FeatureTracker", "TrackFrame", "to_gray", "klt_match", "ransac_inliers"]
 
 _BORDER_PX = 1.0
 _FLAT_CELL_STD = 2.0        # grey levels: cells flatter than this get no corners (sensor noise only)
@@ -204,15 +204,9 @@ class FeatureTracker:
 
     # 2. ---------------------------------------------------------------------------------------
     def _ransac(self, xy0: np.ndarray, xy1: np.ndarray) -> np.ndarray:
-        n = len(xy0)
-        if n < _MIN_RANSAC_POINTS or self.cfg.ransac_threshold_px <= 0:
-            return np.ones(n, bool)
-        thr = self.cfg.ransac_threshold_px / self.camera.focal_px
-        E, mask = cv2.findEssentialMat(xy0, xy1, np.eye(3), method=cv2.RANSAC,
-                                       prob=_RANSAC_CONFIDENCE, threshold=thr)
-        if E is None or mask is None:
-            return np.ones(n, bool)
-        return mask.ravel().astype(bool)
+        if self.cfg.ransac_threshold_px <= 0:
+            return np.ones(len(xy0), bool)
+        return ransac_inliers(xy0, xy1, self.cfg.ransac_threshold_px / self.camera.focal_px)
 
     # 3. ---------------------------------------------------------------------------------------
     def _spacing(self, px: np.ndarray, length: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -347,3 +341,22 @@ def klt_match(img_a: np.ndarray, img_b: np.ndarray, px_a: np.ndarray, config: Ca
         & (p1[:, 1] <= h - 1 - _BORDER_PX)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= cfg.fb_max_err_px) & inside
     return p1, ok
+
+
+def ransac_inliers(xy0: np.ndarray, xy1: np.ndarray, threshold: float) -> np.ndarray:
+    """Inlier mask (N,) of an essential-matrix RANSAC on undistorted normalised correspondences
+    (N, 2) -> (N, 2); `threshold` is the epipolar distance in the normalised plane (px / focal).
+    Fewer than 8 pairs, or no displacement above the threshold, keeps everything."""
+    xy0, xy1 = np.asarray(xy0, np.float64).reshape(-1, 2), np.asarray(xy1, np.float64).reshape(-1, 2)
+    n = len(xy0)
+    if n < _MIN_RANSAC_POINTS or np.max(np.linalg.norm(xy1 - xy0, axis=1)) <= threshold:
+        return np.ones(n, bool)              # every epipolar distance <= displacement <= threshold
+    try:
+        E, mask = cv2.findEssentialMat(xy0, xy1, np.eye(3), method=cv2.RANSAC,
+                                       prob=_RANSAC_CONFIDENCE, threshold=float(threshold))
+    except cv2.error as exc:                 # degenerate motion (e.g. nearly static): keep all
+        log.debug("essential-matrix RANSAC failed (%s); keeping all %d tracks", str(exc).splitlines()[-1], n)
+        return np.ones(n, bool)
+    if E is None or mask is None:
+        return np.ones(n, bool)
+    return mask.ravel().astype(bool)

@@ -145,7 +145,8 @@ def _point_count(h: dict, p: Path, body_bytes: int) -> int:
     except (KeyError, ValueError, IndexError):
         raise DatasetError(f"{p}: PCD header has no valid POINTS or WIDTH/HEIGHT") from None
     if n < 0 or n > body_bytes:  # every point needs at least one byte in either encoding
-        raise DatasetError(f"{p}: PCD declares {n} points but the file has only {body_bytes} bytes of data (truncated or damaged)")
+        raise DatasetError(f"{p}: PCD declares {n} points but the file has only {body_bytes} bytes of data "
+                           "(truncated or damaged)")
     return n
 
 

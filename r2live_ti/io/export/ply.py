@@ -198,7 +198,8 @@ def read_ply_header(path: str | Path) -> PlyHeader:
             if element == "vertex":
                 seen_vertex, count = True, _parse_count(tok[2], p)
             elif not seen_vertex:
-                raise DatasetError(f"{p}: PLY element '{element}' comes before 'vertex'; only files whose first element is vertex are supported")
+                raise DatasetError(f"{p}: PLY element '{element}' comes before 'vertex'; only files whose "
+                                   "first element is vertex are supported")
         elif tok[0] == "property" and element == "vertex":
             if len(tok) != 3 or tok[1] == "list" or tok[1] not in _PLY_TYPES:
                 raise DatasetError(f"{p}: unsupported vertex property '{line.strip()}' (only scalar properties)")
@@ -230,7 +231,10 @@ def _to_cloud(rec: np.ndarray) -> PointCloud:
     if {"red", "green", "blue"} <= set(names):
         rgb = np.stack([rec["red"], rec["green"], rec["blue"]], axis=1)
         if rgb.dtype != np.uint8:
-            rgb = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8) if rgb.dtype.kind == "f" else np.clip(rgb, 0, 255).astype(np.uint8)
+            if rgb.dtype.kind == "f":  # float colours in [0, 1]
+                rgb = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+            else:
+                rgb = np.clip(rgb, 0, 255).astype(np.uint8)
     inten = rec["intensity"].astype(np.float32) if "intensity" in names else None
     return PointCloud(xyz=xyz, rgb=rgb, intensity=inten)
 

@@ -344,9 +344,13 @@ def write_report_html(results_dir: str | Path, out_path: str | Path | None = Non
     acc = rep.get("accuracy")
     if isinstance(acc, dict) and acc:
         sec += ["<h2>Accuracy</h2>", _kv_table(_flatten(acc))]
-    sec += ["<h2>Trajectory</h2>",
-            _img("Trajectory from above over the map", trajectory_picture(None if traj is None else traj[1], gt_in_est, mapped),
-                 f"{0 if traj is None else len(traj[0])} poses; {0 if mapped is None else len(mapped[0])} map points shown")]
+    sec.append("<h2>Trajectory</h2>")
+    if traj is None and mapped is None:
+        sec.append("<p>No trajectory.tum poses and no map in this folder.</p>")
+    else:
+        sec.append(_img("Trajectory from above over the map",
+                        trajectory_picture(None if traj is None else traj[1], gt_in_est, mapped),
+                        f"{0 if traj is None else len(traj[0])} poses; {0 if mapped is None else len(mapped[0])} map points shown"))
     if err is not None:
         sec.append(_img("Position error over time", error_picture(*err)))
     sec += ["<h2>Timing</h2>"]
