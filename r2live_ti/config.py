@@ -66,8 +66,8 @@ class IoConfig:
 @dataclass(frozen=True)
 class ImuConfig:
     rate_hz: float = param(200.0, "Hz", "nominal IMU rate (used to size gaps)", min=1.0)
-    gyro_noise_density: float = param(1.7e-4, "rad/s/sqrt(Hz)", "gyroscope white noise density (BMI088: 0.014 deg/s/sqrt(Hz))", min=0.0)
-    accel_noise_density: float = param(1.8e-3, "m/s^2/sqrt(Hz)", "accelerometer white noise density (BMI088: 175 ug/sqrt(Hz))", min=0.0)
+    gyro_noise_density: float = param(2.44e-4, "rad/s/sqrt(Hz)", "gyroscope white noise density (BMI088: 0.014 deg/s/sqrt(Hz) = 2.44e-4)", min=0.0)
+    accel_noise_density: float = param(1.72e-3, "m/s^2/sqrt(Hz)", "accelerometer white noise density (BMI088: 175 ug/sqrt(Hz) = 1.72e-3)", min=0.0)
     gyro_random_walk: float = param(2.0e-5, "rad/s^2/sqrt(Hz)", "gyroscope bias random walk density", min=0.0)
     accel_random_walk: float = param(3.0e-4, "m/s^3/sqrt(Hz)", "accelerometer bias random walk density", min=0.0)
     gravity_m_s2: float = param(9.81, "m/s^2", "magnitude of gravity", min=0.0)
@@ -145,7 +145,7 @@ class CameraConfig:
     klt_levels: int = param(3, "-", "KLT pyramid levels", min=0)
     fb_max_err_px: float = param(1.0, "px", "max forward-backward KLT error", min=0.0)
     pixel_noise_px: float = param(1.0, "px", "reprojection noise standard deviation", min=0.0)
-    time_offset_s: float = param(0.0, "s", "initial camera time offset t_d (camera stamp + t_d = IMU time)")
+    time_offset_s: float = param(0.0, "s", "initial camera time offset: camera stamp minus true exposure time in the IMU clock (positive = stamps late); the recording's calibration overrides it")
     intrinsics: list = param([], "px", "fx, fy, cx, cy; empty = from the recording's calibration")
     distortion_model: str = param("radtan", "-", "lens distortion model used with `intrinsics`",
                                   choices=("radtan", "equidistant", "none"))

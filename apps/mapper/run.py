@@ -97,7 +97,7 @@ def demo_command(args) -> int:
     runtime.init(args.arch)
     rec = out / "demo.mcap"
     print(f"simulating the demo world -> {rec}", file=sys.stderr)
-    simulate("demo", rec, seed=args.seed, duration_s=args.duration)
+    simulate("demo", rec, seed=args.seed, duration_s=args.duration, compressed_images=True)
     result = execute_run(rec, out / "results", None, arch=args.arch, use_camera=not args.no_camera,
                          progress=not args.no_progress)
     print(format_run_summary(result))

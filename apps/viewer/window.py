@@ -28,7 +28,7 @@ TRAJECTORY_RGB = (1.0, 0.55, 0.05)
 _MAX_DELTA_CHUNKS = 24
 _LIVE_REFRESH_S = 0.15
 _SHOT_TIMEOUT_S = 30.0
-_EXTRA_REDRAWS = 6
+_REDRAW_AFTER_CHANGE_S = 0.6
 
 
 def exit_process(code: int) -> None:
@@ -56,7 +56,7 @@ class ViewerWindow:
         self.screenshot, self.exit_after_s = screenshot, exit_after_s
         self._t_open = time.monotonic()
         self._ticks = 0
-        self._redraws_left = _EXTRA_REDRAWS
+        self._redraw_until = self._t_open + _REDRAW_AFTER_CHANGE_S
         self._shot_state = "none" if screenshot is None else "pending"  # pending -> requested -> done
         self._ready = False  # subclasses set it when the scene shows what a screenshot should show
         self._view_fitted = False
@@ -209,10 +209,9 @@ class ViewerWindow:
                     and self._shot_state in ("none", "done"):
                 exit_process(0)
             if changed:
-                self._redraws_left = _EXTRA_REDRAWS
-            if self._redraws_left > 0:  # swapchains present a few frames late (seen on Xvfb):
-                self._redraws_left -= 1  # keep drawing so the latest state reaches the screen
-                self.window.post_redraw()
+                self._redraw_until = now + _REDRAW_AFTER_CHANGE_S
+            if now < self._redraw_until:  # swapchains present a few frames late (seen on Xvfb):
+                self.window.post_redraw()  # keep drawing a moment so the latest state reaches the screen
             return changed
         except Exception:  # noqa: BLE001 - a GUI callback must not leave a half-dead window
             log.exception("viewer tick failed")

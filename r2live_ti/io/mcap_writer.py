@@ -12,7 +12,7 @@ that plain `mcap` + `mcap_ros2` (and Foxglove, rosbags, ros2 bag) read.
   actually used in `self.compression`.
 - Metadata convention: `add_json_metadata(name, obj)` stores one MCAP metadata record `name`
   with the single key "json" holding `json.dumps(obj, sort_keys=True)`; `read_json_metadata`
-  reverses it. The simulator writes "calibration" (the calibration dict of common.md), "truth"
+  reverses it. The simulator writes "calibration" (the calibration dict of common.md), "simulation"
   and "faults" this way.
 - Ground truth with true biases (`PoseStamped` with gyro_bias/accel_bias): `write` also writes
   `<topic>/bias` (geometry_msgs/msg/TwistStamped, see messages.py) just before the pose.

@@ -117,16 +117,17 @@ def _dlt(xy, valid, R_CG, t_C) -> np.ndarray:
 
 def _residuals(P, xy, valid, R_CG, t_C, S):
     """Whitened residuals e (L, M, 2), Jacobians de/dP (L, M, 2, 3), depths (L, M)."""
-    pc = np.einsum("mij,lj->lmi", R_CG, P) + t_C[None]
+    pc = P @ np.transpose(R_CG, (0, 2, 1)) + t_C[:, None]                  # (M, L, 3)
+    pc = np.transpose(pc, (1, 0, 2))                                       # (L, M, 3)
     z = pc[..., 2]
     zs = np.where(np.abs(z) > 1e-12, z, 1e-12)
     proj = pc[..., :2] / zs[..., None]
     r = (xy - proj) * valid[..., None]
-    Jpi = np.zeros(P.shape[:1] + R_CG.shape[:1] + (2, 3))
+    Jpi = np.zeros(P.shape[:1] + R_CG.shape[:1] + (2, 3))                  # d pi / d p_C (eq. S10, f = 1)
     Jpi[..., 0, 0] = Jpi[..., 1, 1] = 1.0 / zs
     Jpi[..., :, 2] = -proj / zs[..., None]
-    J = -np.einsum("lmab,lmbc,mcd->lmad", S, Jpi, R_CG) * valid[..., None, None]
-    e = np.einsum("lmab,lmb->lma", S, r)
+    J = -((S @ Jpi) @ R_CG[None]) * valid[..., None, None]
+    e = (S @ r[..., None])[..., 0]
     return e, J, z
 
 
@@ -134,8 +135,9 @@ def _gauss_newton(P, xy, valid, R_CG, t_C, S, iterations):
     P = np.where(np.isfinite(P), P, 0.0)
     for _ in range(max(1, iterations)):
         e, J, _ = _residuals(P, xy, valid, R_CG, t_C, S)
-        H = np.einsum("lmai,lmaj->lij", J, J)
-        g = np.einsum("lmai,lma->li", J, e)
+        Jf = J.reshape(len(P), -1, 3)
+        H = np.transpose(Jf, (0, 2, 1)) @ Jf
+        g = (np.transpose(Jf, (0, 2, 1)) @ e.reshape(len(P), -1, 1))[..., 0]
         ok = np.linalg.det(H) > 1e-30
         H_safe = np.where(ok[:, None, None], H, np.eye(3))
         step = -np.linalg.solve(H_safe, g[..., None])[..., 0]
@@ -143,7 +145,8 @@ def _gauss_newton(P, xy, valid, R_CG, t_C, S, iterations):
         if np.all(np.abs(step) < 1e-10 * (1.0 + np.abs(P))):
             break
     e, J, _ = _residuals(P, xy, valid, R_CG, t_C, S)
-    return P, np.einsum("lmai,lmaj->lij", J, J), e
+    Jf = J.reshape(len(P), -1, 3)
+    return P, np.transpose(Jf, (0, 2, 1)) @ Jf, e
 
 
 def _invert_normal(H, P) -> tuple[np.ndarray, np.ndarray]:
