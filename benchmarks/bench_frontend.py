@@ -47,38 +47,50 @@ def _table(title, rows):
             print(_row(name, vals))
 
 
-def load_frames(motion: str):
+def load_frames(motion: str, zoom: float = 1.35):
+    """(camera, 640x512 grey frames). motion="rotate": a virtual pinhole camera with `zoom` times the
+    focal length looks into each frame through an oscillating rotation (no black borders)."""
     from r2live_ti.io.sources.euroc_source import EurocSource
 
     src = EurocSource(EUROC, roles=("camera",), cameras=["cam0"])
     cam = CameraModel.from_calibration(src.calibration()).scaled(W / 752, H / 480)
     imgs = [cv2.resize(r.image, (W, H), interpolation=cv2.INTER_AREA) for r in src]
-    if motion == "rotate":
-        # pinhole homography of a rotation (the lens distortion is ignored: a 2-D test pattern)
-        K = cam.K
-        out = []
-        for k, img in enumerate(imgs):
-            r = np.radians([4.0 * np.sin(0.31 * k), 6.0 * np.sin(0.23 * k), 0.0])
-            Hm = K @ exp_so3(r).T @ np.linalg.inv(K)
-            out.append(cv2.warpPerspective(img, Hm, (W, H), flags=cv2.INTER_LINEAR))
-        imgs = out
-    return cam, imgs
+    if motion != "rotate":
+        return cam, imgs
+    # pinhole homography of a rotation (the lens distortion is ignored: a 2-D test pattern)
+    K_src = cam.K
+    virt = CameraModel(W, H, cam.fx * zoom, cam.fy * zoom, cam.cx, cam.cy)
+    out = []
+    for k, img in enumerate(imgs):
+        r = np.radians([4.0 * np.sin(0.31 * k), 6.0 * np.sin(0.23 * k), 0.0])
+        Hm = K_src @ exp_so3(r) @ np.linalg.inv(virt.K)          # virtual pixel -> source pixel
+        warped = cv2.warpPerspective(img, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                     borderValue=0)
+        valid = cv2.warpPerspective(np.full_like(img, 255), Hm, (W, H),
+                                    flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0)
+        if valid.min() == 0:
+            raise RuntimeError(f"zoom {zoom} too small: frame {k} shows outside the source image")
+        out.append(warped)
+    return virt, out
 
 
 def bench_tracker(cam, imgs, cfg, repeat):
     stages = {k: [] for k in ("detect", "klt", "ransac", "total")}
-    counts = []
+    counts, life = [], {}
     for rep in range(repeat + 1):                 # pass 0 warms up OpenCV
         tr = FeatureTracker(cam, cfg)
         for k, img in enumerate(imgs):
             f = tr.track(0.05 * k, img)
+            if rep == 0:
+                for i in f.ids:
+                    life[int(i)] = life.get(int(i), 0) + 1
             if rep == 0 or k == 0:
                 continue
             for s in stages:
                 stages[s].append(f.timings_ms[s])
             counts.append((len(f), f.counts.get("tracked", 0), f.counts.get("new", 0), f.is_keyframe))
     c = np.array(counts, np.float64)
-    return stages, c
+    return stages, c, np.array(list(life.values()))
 
 
 def bench_landmarks(cfg, frames=200, n=150, seed=0):
@@ -127,11 +139,14 @@ def main() -> int:
         cv2.setNumThreads(args.threads)
     cfg = CameraConfig(max_features=args.features, detector=args.detector)
     cam, imgs = load_frames(args.motion)
-    stages, c = bench_tracker(cam, imgs, cfg, args.repeat)
+    stages, c, lengths = bench_tracker(cam, imgs, cfg, args.repeat)
     print(f"front end: {len(imgs)} EuRoC cam0 frames at {W}x{H}, motion={args.motion}, detector={args.detector}, "
           f"max_features={args.features}, OpenCV {cv2.__version__} ({cv2.getNumThreads()} threads)")
     print(f"features/frame {c[:, 0].mean():.0f}, tracked {c[:, 1].mean():.0f}, new {c[:, 2].mean():.1f}, "
           f"keyframes {100 * c[:, 3].mean():.0f} %")
+    q = np.percentile(lengths, [10, 25, 50, 75, 90])
+    print(f"track lengths (frames, {len(lengths)} tracks): p10 {q[0]:.0f}, p25 {q[1]:.0f}, median {q[2]:.0f}, "
+          f"p75 {q[3]:.0f}, p90 {q[4]:.0f}, max {lengths.max()}")
     _table("tracker stages per image", [(k, v) for k, v in stages.items()])
     kf, other, mgr = bench_landmarks(cfg)
     _table(f"landmarks (synthetic, 150 tracks, window 10; {len(mgr)} stored at the end)",

@@ -138,7 +138,7 @@ def point_row(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), po
     e, w, d = ti.f64(ti.math.nan), ti.f64(0.0), ti.f64(0.0)
     n = ti.Vector([0.0, 0.0, 0.0], ti.f64)
     H = ti.Vector.zero(ti.f64, 6)
-    if bi[K - 1] < 0 or bd[K - 1] > max_d2:
+    if bi[K - 1] < 0 or ti.f64(bd[K - 1]) > max_d2:
         reason = 1
     else:
         c, cov = fit_patch(ppts, bi, K)                                 # 3. plane fit

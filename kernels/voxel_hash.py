@@ -282,16 +282,20 @@ def scan_voxel(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), t
                n_slots: ti.i32, voxel_size_m: ti.f64, qx: ti.f64, qy: ti.f64, qz: ti.f64,
                kx: ti.i32, ky: ti.i32, kz: ti.i32, ox: ti.i32, oy: ti.i32, oz: ti.i32,
                max_d2: ti.f64, bd, bi, K: ti.template()):
-    """Merge the points of voxel k + o into the sorted top-K (bd, bi); returns the new pair."""
-    lim = ti.min(bd[K - 1], max_d2)
+    """Merge the points of voxel k + o into the sorted top-K (bd f32, bi); returns the new pair.
+
+    Candidate distances are f32 (the stored points are f32; ~20 % faster than f64): d2 of the
+    f32 query and point, exactly as the NumPy reference ranks them."""
+    lim = ti.min(ti.f64(bd[K - 1]), max_d2)
     if box_gap2(qx, qy, qz, kx, ky, kz, voxel_size_m, ox, oy, oz) <= lim:
         pi = find_voxel(tab, tmask, kx + ox, ky + oy, kz + oz)
         if pi >= 0:
             base = pi * n_slots
+            fx, fy, fz = ti.f32(qx), ti.f32(qy), ti.f32(qz)
             for j in range(pcount[pi]):
-                dx = ti.f64(ppts[base + j, 0]) - qx
-                dy = ti.f64(ppts[base + j, 1]) - qy
-                dz = ti.f64(ppts[base + j, 2]) - qz
+                dx = ppts[base + j, 0] - fx
+                dy = ppts[base + j, 1] - fy
+                dz = ppts[base + j, 2] - fz
                 d2 = dx * dx + dy * dy + dz * dz
                 if d2 < bd[K - 1]:  # stable, branchless insertion: equal distances keep order
                     idx = base + j
@@ -312,13 +316,13 @@ def knn_topk(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), tma
              max_d2: ti.f64, K: ti.template(), NB: ti.template()):
     """The K nearest stored points to q among its voxel and NB - 1 neighbours (NB = 7 or 27).
 
-    Returns (d2 (K,) f64 ascending, inf-padded; idx (K,) i32 = pool row p * N + slot, -1 padded).
-    Exact over that candidate set: a neighbour voxel is skipped only when its box lies farther
-    than the current K-th distance or than max_d2 (its points could not change the outcome: the
-    caller rejects a point whose K-th neighbour lies beyond max_d2). Ties keep the earlier
-    candidate (own voxel first, then the neighbour order of OFFSETS_7 / OFFSETS_27).
+    Returns (d2 (K,) f32 ascending, padded with 3e38; idx (K,) i32 = pool row p * N + slot, -1
+    padded). Exact over that candidate set: a neighbour voxel is skipped only when its box lies
+    farther than the current K-th distance or than max_d2 (its points could not change the
+    outcome: the caller rejects a point whose K-th neighbour lies beyond max_d2). Ties keep the
+    earlier candidate (own voxel first, then the neighbour order of OFFSETS_7 / OFFSETS_27).
     """
-    bd = ti.Vector([1e300] * K, ti.f64)
+    bd = ti.Vector([3e38] * K, ti.f32)
     bi = ti.Vector([-1] * K, ti.i32)
     kx = ti.cast(ti.floor(qx / voxel_size_m), ti.i32)
     ky = ti.cast(ti.floor(qy / voxel_size_m), ti.i32)
@@ -346,7 +350,7 @@ def knn_query(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
                           1e300, K, NB)
         for r in ti.static(range(K)):
             if bi[r] >= 0:
-                out_d[i, r] = ti.sqrt(bd[r])
+                out_d[i, r] = ti.sqrt(ti.f64(bd[r]))
                 for a in ti.static(range(3)):
                     out_p[i, r, a] = ppts[bi[r], a]
             else:

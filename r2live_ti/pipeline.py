@@ -57,8 +57,9 @@ class RunResult:
 class _Collector:
     """Subscribes to estimator events and keeps what the results folder needs."""
 
-    def __init__(self, t0_ns: int):
+    def __init__(self, t0_ns: int, dense=None):
         self.t0_ns = t0_ns
+        self.dense = dense  # DenseMap or None
         self.stamps_s: list[float] = []
         self.stamps_ns: list[int] = []
         self.p_GI: list[np.ndarray] = []
@@ -68,7 +69,12 @@ class _Collector:
         self.health: list[dict] = []
 
     def __call__(self, event) -> None:
-        if type(event).__name__ != "FrameProcessed":
+        name = type(event).__name__
+        if name == "MapUpdated" and self.dense is not None and self.p_GI:
+            self.dense.add(np.asarray(event.points_G, np.float32), getattr(event, "rgb", None),
+                           getattr(event, "intensity", None), sensor_p_G=self.p_GI[-1])
+            return
+        if name != "FrameProcessed":
             return
         self.stamps_s.append(float(event.stamp_s))
         self.stamps_ns.append(int(event.stamp_ns))
@@ -127,6 +133,10 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     est = Estimator(cfg, calib, lidar_map)
     stop = stop or threading.Event()
     state = _RunState(src, est, cfg, use_camera=use_camera and cfg.camera.enabled)
+    if cfg.output.write_map:
+        from .map.dense_map import DenseMap  # noqa: PLC0415
+
+        state.dense = DenseMap(cfg.map, out / "dense_tiles")
     try:
         state.loop(start_s, end_s, on_progress, stop)
     finally:
@@ -140,6 +150,7 @@ class _RunState:
         self.src, self.est, self.cfg, self.use_camera = src, est, cfg, use_camera
         self.t0_ns: int | None = None
         self.collector: _Collector | None = None
+        self.dense = None
         self.gt: list[PoseStamped] = []
         self.counts = {"imu": 0, "lidar": 0, "camera": 0, "ground_truth": 0}
         self.errors: list[str] = []
@@ -154,7 +165,7 @@ class _RunState:
                 break
             if self.t0_ns is None:
                 self.t0_ns = rec.stamp_ns
-                self.collector = _Collector(self.t0_ns)
+                self.collector = _Collector(self.t0_ns, self.dense)
                 self.est.subscribe(self.collector)
             t_s = (rec.stamp_ns - self.t0_ns) * 1e-9
             if start_s is not None and t_s < start_s:
@@ -238,9 +249,21 @@ def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, 
         files[fmt] = str(out / name)
     _write_csv(out / "timings.csv", col.timings)
     _write_csv(out / "health.csv", col.health)
+    if st.gt:
+        from .eval.trajectory import trajectory_from_poses  # noqa: PLC0415
+
+        write_tum(trajectory_from_poses(st.gt), out / "gt_trajectory.tum")
+        files["ground_truth"] = str(out / "gt_trajectory.tum")
     report = _report(st, col, traj, cfg, dataset, interrupted)
+    if st.dense is not None:
+        report["map"] = st.dense.finalize(out / "map.ply")
+        files["map"] = str(out / "map.ply")
     _write_text(out / "report.json", json.dumps(report, indent=2, default=_json_default))
     files.update(timings=str(out / "timings.csv"), health=str(out / "health.csv"), report=str(out / "report.json"))
+    if cfg.output.report_html:
+        from .io.export.report_html import write_report_html  # noqa: PLC0415
+
+        files["report_html"] = str(write_report_html(out))
     return RunResult(out_dir=out, report=report, interrupted=interrupted, files=files)
 
 
@@ -268,9 +291,11 @@ def _accuracy(traj, gt: list[PoseStamped]) -> dict:
     from .eval import evaluate  # noqa: PLC0415
     from .eval.trajectory import trajectory_from_poses  # noqa: PLC0415
 
+    from .eval.api import to_json_dict  # noqa: PLC0415
+
     try:
-        return evaluate(traj, trajectory_from_poses(gt), align="se3")
-    except R2liveError as exc:
+        return to_json_dict(evaluate(traj, trajectory_from_poses(gt), align="se3"))
+    except (R2liveError, ValueError) as exc:
         return {"error": str(exc)}
 
 

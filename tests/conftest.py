@@ -26,3 +26,14 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared recordings not found at {SHARED_DATA} (they live beside the repository)")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def demo_recording(tmp_path_factory, ti_cpu) -> Path:
+    """A short seeded simulation of the demo world (8 s: 2 s at rest, then walking), shared by
+    the end-to-end tests so CI simulates it once."""
+    from r2live_ti.sim import simulate
+
+    path = tmp_path_factory.mktemp("sim") / "demo8.mcap"
+    simulate("demo", path, seed=3, duration_s=8.0, compressed_images=True)
+    return path

@@ -138,7 +138,7 @@ def test_knn_exact_vs_brute_force_and_ckdtree(ti_cpu, neighbours):
     d_t, p_t = tmap.knn(queries, k)
     d_n, p_n = nmap.knn(queries, k)
     # same candidate set semantics in both backends (over all queries)
-    np.testing.assert_allclose(d_t, d_n, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(d_t, d_n, rtol=1e-6, atol=1e-7)
     np.testing.assert_array_equal(p_t, p_n)
     # brute force over every stored point, and cKDTree, where the true neighbours are searched
     d_bf = np.empty((len(queries), k))
@@ -148,10 +148,10 @@ def test_knn_exact_vs_brute_force_and_ckdtree(ti_cpu, neighbours):
     d_kd, _ = cKDTree(stored).query(queries.astype(np.float64), k=k)
     covered = _search_covers_ball(queries.astype(np.float64), d_bf[:, -1], 1.0, neighbours)
     assert covered.sum() > 300
-    np.testing.assert_allclose(d_t[covered], d_bf[covered], rtol=1e-9)
-    np.testing.assert_allclose(d_t[covered], d_kd[covered], rtol=1e-6)
+    np.testing.assert_allclose(d_t[covered], d_bf[covered], rtol=1e-6, atol=1e-6)  # f32 ranking
+    np.testing.assert_allclose(d_t[covered], d_kd[covered], rtol=1e-6, atol=1e-6)
     # elsewhere the search set is a subset: never closer than the true neighbours
-    assert np.all(d_t >= d_bf - 1e-9)
+    assert np.all(d_t >= d_bf - 1e-6)
 
 
 def test_knn_padding_far_from_map(maps):

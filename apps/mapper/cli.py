@@ -105,6 +105,29 @@ def cmd_run(args) -> int:
     return run_command(args)
 
 
+def cmd_export(args) -> int:
+    from r2live_ti.io.export.results import export_results
+
+    crop = None
+    if args.crop:
+        try:
+            crop = tuple(float(v) for v in args.crop.split(","))
+        except ValueError as exc:
+            raise CliError(f"--crop expects xmin,ymin,zmin,xmax,ymax,zmax in metres, got {args.crop!r}") from exc
+        if len(crop) != 6:
+            raise CliError(f"--crop expects 6 numbers (xmin,ymin,zmin,xmax,ymax,zmax), got {len(crop)}")
+    summary = export_results(args.results, args.out, fmt=args.format, voxel_m=args.voxel, crop=crop)
+    print(f"wrote {summary['path']}: {summary['points']} points ({summary['format']}, from {summary['source']})")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from r2live_ti.io.export.report_html import write_report_html
+
+    print(f"wrote {write_report_html(args.results)}")
+    return 0
+
+
 def cmd_profile(args) -> int:
     from .profile import profile_command
 
@@ -191,6 +214,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _arch_arg(p)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("export", help="re-export the dense map of a results folder (format, voxel, crop)")
+    p.add_argument("results", help="results folder of a run")
+    p.add_argument("--format", default="ply", choices=["ply", "pcd"])
+    p.add_argument("--voxel", type=float, default=None, help="coarser voxel edge (m)")
+    p.add_argument("--crop", default=None, help="xmin,ymin,zmin,xmax,ymax,zmax (m, world frame)")
+    p.add_argument("--out", default=None, help="output file (default RESULTS/map_export.FORMAT)")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("report", help="(re)write report.html of a results folder")
+    p.add_argument("results")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("profile", help="run with Taichi's kernel profiler (CPU) and print per-kernel/per-stage tables")
     p.add_argument("dataset")

@@ -91,8 +91,7 @@ class ViewerWindow:
         self.panel = gui.Vert(0.4 * em, gui.Margins(0.6 * em, 0.6 * em, 0.6 * em, 0.6 * em))
         self.status = gui.Label("")
         self.panel.add_child(self.status)
-        self.controls = gui.Vert(0.3 * em)
-        self.panel.add_child(self.controls)
+        self.build_controls(self.panel, em)
         self.panel.add_fixed(0.5 * em)
         grid = gui.VGrid(2, 0.25 * em)
         self._readout_labels = {}
@@ -112,6 +111,9 @@ class ViewerWindow:
         self._image_aspect = 0.75
         self.panel.add_child(self.image)
         self.window.add_child(self.panel)
+
+    def build_controls(self, panel, em: float) -> None:
+        """Subclass hook: add mode-specific controls under the status line."""
 
     def _on_layout(self, ctx) -> None:
         r = self.window.content_rect
@@ -267,17 +269,16 @@ class ResultsWindow(ViewerWindow):
     """A results folder: the whole map at open; play replays the trajectory and reveals the map."""
 
     def __init__(self, data: ResultsData, *, play: bool = False, speed: float = 1.0, progressive: bool = True, **kw):
-        super().__init__(f"r2live_ti viewer - {data.path}", **kw)
         self.data = data
         self.playback = Playback(data.t_s, speed=speed)
         self.progressive = progressive
+        super().__init__(f"r2live_ti viewer - {data.path}", **kw)
         self._shown = 0
         self._delta_chunks = 0
         self._index = None
         self._last = time.monotonic()
         self._pose_size = _pose_size(data.xyz, data.p)
         self.status.text = f"results: {data.path.name}\n{len(data.xyz):,} map points, {len(data.t_s)} poses"
-        self._build_controls(speed)
         self._refresh(force=True)
         bounds = _bounds(data.xyz, data.p)
         if bounds is not None:
@@ -286,9 +287,11 @@ class ResultsWindow(ViewerWindow):
             self.playback.play()
         self._ready = True
 
-    def _build_controls(self, speed: float) -> None:
+    def build_controls(self, panel, em: float) -> None:
         gui = self.gui
-        row = gui.Horiz(0.3 * self.window.theme.font_size)
+        self.controls = gui.Vert(0.3 * em)
+        panel.add_child(self.controls)
+        row = gui.Horiz(0.3 * em)
         self.play_button = gui.Button("Play")
         self.play_button.set_on_clicked(self._on_play)
         back, fwd = gui.Button("< Step"), gui.Button("Step >")
@@ -302,12 +305,12 @@ class ResultsWindow(ViewerWindow):
         self.slider.double_value = self.playback.t
         self.slider.set_on_value_changed(self._on_seek)
         self.controls.add_child(self.slider)
-        opts = gui.Horiz(0.3 * self.window.theme.font_size)
+        opts = gui.Horiz(0.3 * em)
         self.speed_box = gui.Combobox()
         self._speeds = [0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0]
         for s in self._speeds:
             self.speed_box.add_item(f"{s:g}x")
-        self.speed_box.selected_index = int(np.argmin([abs(s - speed) for s in self._speeds]))
+        self.speed_box.selected_index = int(np.argmin([abs(s - self.playback.speed) for s in self._speeds]))
         self.speed_box.set_on_selection_changed(lambda _t, i: setattr(self.playback, "speed", self._speeds[i]))
         self.reveal_box = gui.Checkbox("reveal map over time")
         self.reveal_box.checked = self.progressive
@@ -419,7 +422,6 @@ class LiveWindow(ViewerWindow):
         with self._lock:
             msgs = list(self._inbox)
             self._inbox.clear()
-        if os.environ.get('R2V_DEBUG'): log.warning('DEBUG tick %d msgs %d', self._ticks, len(msgs))
         for m in msgs:
             self._apply(m)
         if self._eof and not self.finished:  # the parent closed the stream without "finished"

@@ -368,6 +368,12 @@ def _stamp_strings(traj: Trajectory) -> list[str]:
     return [repr(float(s)) for s in traj.stamps_s]
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _atomic_write(path, lines: Iterable[str]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -379,6 +385,7 @@ def _atomic_write(path, lines: Iterable[str]) -> Path:
                 fh.write("\n")
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; give the file normal permissions
         os.replace(tmp, path)
     except BaseException:
         try:

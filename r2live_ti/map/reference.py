@@ -212,10 +212,14 @@ class NumpyVoxelMap:
         return cand.reshape(m, -1, 3), valid.reshape(m, -1)
 
     def _knn64(self, q: np.ndarray, k: int, neighbours: int):
-        """Squared distances (M, k) f64 (inf padded) and neighbours (M, k, 3) f32 (nan padded)."""
+        """Squared distances (M, k) (inf padded) and neighbours (M, k, 3) f32 (nan padded).
+
+        Candidates are ranked by the f32 squared distance between the f32 query and the stored
+        point, as the kernel does (returned as f64)."""
         cand, valid = self._candidates(q, neighbours)
-        diff = cand.astype(np.float64) - q[:, None, :]
-        d2 = np.where(valid, np.einsum("mcj,mcj->mc", diff, diff), np.inf)
+        diff = cand - q.astype(np.float32)[:, None, :]
+        d2 = np.where(valid, (diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
+                              + diff[..., 2] * diff[..., 2]).astype(np.float64), np.inf)
         order = np.argsort(d2, axis=1, kind="stable")[:, :k]
         d2k = np.take_along_axis(d2, order, axis=1)
         pts = np.take_along_axis(cand, order[..., None], axis=1)

@@ -11,9 +11,11 @@ keyframes of the sliding window feed the camera update and new tracks get triang
 2. RANSAC: an essential matrix is fitted to the surviving pairs in undistorted normalised
    coordinates (threshold ransac_threshold_px / focal); outliers are dropped.
 3. Spacing: tracks closer than min_feature_dist_px to a longer track are dropped.
-4. Detection: when fewer than max_features remain, new corners (Shi-Tomasi or FAST) are detected
-   cell by cell on a grid_cols x grid_rows grid, each cell filled up to its share of the budget,
-   away from existing features. New tracks get the next integer ids (never reused).
+4. Detection: when fewer than max_features remain, corners (Shi-Tomasi with a quality relative
+   to the image's strongest corner, or FAST) are detected away from the existing features and
+   spread over a grid_cols x grid_rows grid: every cell is first filled up to its share of the
+   budget, the rest of the budget goes to the strongest remaining corners anywhere (so textured
+   cells take over from flat ones). New tracks get the next integer ids (never reused).
 5. Keyframe: the frame is a keyframe when it is the first, when the mean parallax of the tracks
    shared with the last keyframe reaches keyframe_parallax_px, or when fewer than
    keyframe_min_tracked_ratio of the last keyframe's features are still tracked.
@@ -40,7 +42,6 @@ log = logging.getLogger(__name__)
 __all__ = ["FeatureTracker", "TrackFrame", "to_gray", "klt_match", "ransac_inliers"]
 
 _BORDER_PX = 1.0
-_FLAT_CELL_STD = 2.0        # grey levels: cells flatter than this get no corners (sensor noise only)
 _RANSAC_CONFIDENCE = 0.999
 _MIN_RANSAC_POINTS = 8
 
@@ -210,22 +211,26 @@ class FeatureTracker:
 
     # 3. ---------------------------------------------------------------------------------------
     def _spacing(self, px: np.ndarray, length: np.ndarray, ids: np.ndarray) -> np.ndarray:
-        """Indices of tracks kept so no two are closer than min_feature_dist_px (longest first)."""
+        """Indices of tracks kept so no two are closer than min_feature_dist_px (longest first;
+        distances on the pixel grid, i.e. to about 1 px)."""
         if len(px) < 2:
             return np.arange(len(px))
         order = np.lexsort((ids, -length))                 # longest first, older id on ties
-        r = self.cfg.min_feature_dist_px
-        kept: list[int] = []
-        kept_px = np.zeros((0, 2))
+        r = max(1, int(round(self.cfg.min_feature_dist_px)))
+        occupied = np.zeros((self.camera.height, self.camera.width), np.uint8)
+        uv = np.clip(np.round(px).astype(int), 0, [self.camera.width - 1, self.camera.height - 1])
+        kept = []
         for i in order:
-            if kept and np.min(np.sum((kept_px - px[i]) ** 2, axis=1)) < r * r:
+            u, v = int(uv[i, 0]), int(uv[i, 1])
+            if occupied[v, u]:
                 continue
             kept.append(int(i))
-            kept_px = np.vstack([kept_px, px[i]])
+            cv2.circle(occupied, (u, v), r - 1, 1, -1)
         return np.sort(np.asarray(kept, np.int64))
 
     # 4. ---------------------------------------------------------------------------------------
     def _detect(self, img: np.ndarray, px: np.ndarray) -> np.ndarray:
+        """New corners (M, 2) away from `px`, spread over the grid (module docstring, step 4)."""
         budget = int(self.cfg.max_features) - len(px)
         if budget <= 0:
             return np.zeros((0, 2))
@@ -233,41 +238,35 @@ class FeatureTracker:
         r = max(1, int(round(self.cfg.min_feature_dist_px)))
         for u, v in np.round(px).astype(int):
             cv2.circle(mask, (int(u), int(v)), r, 0, -1)
-        cols, rows = int(self.cfg.grid_cols), int(self.cfg.grid_rows)
-        H, W = img.shape
-        cells = [(i * H // rows, (i + 1) * H // rows, j * W // cols, (j + 1) * W // cols)
-                 for i in range(rows) for j in range(cols)]
-        quota = math.ceil(self.cfg.max_features / len(cells))
-        have = np.zeros(len(cells), int)
-        if len(px):
-            ci = np.minimum((px[:, 1] * rows / H).astype(int), rows - 1) * cols + \
-                np.minimum((px[:, 0] * cols / W).astype(int), cols - 1)
-            have = np.bincount(ci, minlength=len(cells))
-        out = []
-        for c, (y0, y1, x0, x1) in enumerate(cells):
-            want = min(quota - int(have[c]), budget - sum(len(o) for o in out))
-            if want <= 0:
-                continue
-            pts = self._detect_cell(img[y0:y1, x0:x1], mask[y0:y1, x0:x1], want)
-            if len(pts):
-                pts = pts + np.array([x0, y0], np.float64)
-                for u, v in np.round(pts).astype(int):
-                    cv2.circle(mask, (int(u), int(v)), r, 0, -1)
-                out.append(pts)
-        return np.concatenate(out) if out else np.zeros((0, 2))
-
-    def _detect_cell(self, roi: np.ndarray, mask: np.ndarray, want: int) -> np.ndarray:
-        if not mask.any() or float(roi.std()) < _FLAT_CELL_STD:
+        cand = self._candidates(img, mask)                   # strongest first
+        if not len(cand):
             return np.zeros((0, 2))
+        cols, rows = int(self.cfg.grid_cols), int(self.cfg.grid_rows)
+        quota = math.ceil(self.cfg.max_features / (cols * rows))
+        have = np.bincount(self._cell(px), minlength=cols * rows) if len(px) else np.zeros(cols * rows, int)
+        cells = self._cell(cand)
+        chosen = _select(cand, cells, mask, have, quota, budget, r)
+        return cand[chosen]
+
+    def _cell(self, px: np.ndarray) -> np.ndarray:
+        cols, rows = int(self.cfg.grid_cols), int(self.cfg.grid_rows)
+        cx = np.clip((px[:, 0] * cols / self.camera.width).astype(int), 0, cols - 1)
+        cy = np.clip((px[:, 1] * rows / self.camera.height).astype(int), 0, rows - 1)
+        return cy * cols + cx
+
+    def _candidates(self, img: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Corner candidates (K, 2), strongest first: Shi-Tomasi (quality relative to the image's
+        strongest corner, min distance applied) or FAST (absolute threshold, non-max suppressed)."""
+        cap = 4 * int(self.cfg.max_features)
         if self.cfg.detector == "fast":
-            kps = self._fast.detect(roi, mask)
+            kps = self._fast.detect(img, mask)
             if not kps:
                 return np.zeros((0, 2))
             pts = np.array([k.pt for k in kps], np.float64)
             resp = np.array([k.response for k in kps])
-            order = np.lexsort((pts[:, 0], pts[:, 1], -resp))
-            return _greedy_min_dist(pts[order], self.cfg.min_feature_dist_px, want)
-        c = cv2.goodFeaturesToTrack(roi, maxCorners=want, qualityLevel=float(self.cfg.gftt_quality),
+            order = np.lexsort((pts[:, 0], pts[:, 1], -resp))      # ties broken by position
+            return pts[order][: 4 * cap]
+        c = cv2.goodFeaturesToTrack(img, maxCorners=cap, qualityLevel=float(self.cfg.gftt_quality),
                                     minDistance=float(self.cfg.min_feature_dist_px), mask=mask, blockSize=3)
         return np.zeros((0, 2)) if c is None else c.reshape(-1, 2).astype(np.float64)
 
@@ -304,17 +303,28 @@ class FeatureTracker:
         return bool(parallax >= self.cfg.keyframe_parallax_px or few), parallax
 
 
-def _greedy_min_dist(pts: np.ndarray, min_dist: float, want: int) -> np.ndarray:
-    """The first `want` points of `pts` (strongest first) no closer than min_dist to a kept one."""
-    kept: list[np.ndarray] = []
-    r2 = min_dist * min_dist
-    for p in pts:
-        if kept and np.min(np.sum((np.asarray(kept) - p) ** 2, axis=1)) < r2:
-            continue
-        kept.append(p)
-        if len(kept) >= want:
-            break
-    return np.asarray(kept, np.float64).reshape(-1, 2)
+def _select(cand: np.ndarray, cells: np.ndarray, mask: np.ndarray, have: np.ndarray, quota: int,
+            budget: int, radius: int) -> np.ndarray:
+    """Indices of the chosen candidates (strongest first): pass 1 fills every grid cell up to
+    `quota` (counting the tracked features already there), pass 2 spends what is left of the
+    budget on the strongest remaining candidates anywhere; no two closer than `radius`."""
+    free = mask.copy()
+    count = have.astype(int).copy()
+    taken = np.zeros(len(cand), bool)
+    uv = np.clip(np.round(cand).astype(int), 0, [mask.shape[1] - 1, mask.shape[0] - 1])
+    chosen: list[int] = []
+    for capped in (True, False):
+        for k in range(len(cand)):
+            if len(chosen) >= budget:
+                return np.asarray(chosen, np.int64)
+            u, v = int(uv[k, 0]), int(uv[k, 1])
+            if taken[k] or not free[v, u] or (capped and count[cells[k]] >= quota):
+                continue
+            taken[k] = True
+            chosen.append(k)
+            count[cells[k]] += 1
+            cv2.circle(free, (u, v), radius, 0, -1)
+    return np.asarray(chosen, np.int64)
 
 
 def klt_match(img_a: np.ndarray, img_b: np.ndarray, px_a: np.ndarray, config: CameraConfig | None = None,
