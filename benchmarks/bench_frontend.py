@@ -119,7 +119,7 @@ def bench_landmarks(cfg, frames=200, n=150, seed=0):
         prev = ids
         t0 = time.perf_counter()
         mgr.visible(f)
-        u = mgr.add_frame(f, R, t)
+        mgr.add_frame(f, R, t)
         (kf_ms if f.is_keyframe else other_ms).append((time.perf_counter() - t0) * 1e3)
     return kf_ms[2:], other_ms[2:], mgr
 

@@ -43,22 +43,30 @@ def room(rng, n, half=15.0, height=5.0, noise=0.003):
     return (p + rng.normal(0, noise, (n, 3))).astype(np.float32)
 
 
+class Times(np.ndarray):
+    """Wall ms per call, with the process CPU ms per call attached (`.cpu`)."""
+
+
 def timeit(fn, reps: int, warmup: int = 2) -> np.ndarray:
     for _ in range(warmup):
         fn()
     runtime.sync()
-    out = []
+    wall, cpu = [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         runtime.sync()
-        out.append(time.perf_counter() - t0)
-    return np.array(out) * 1e3
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    out = (np.array(wall) * 1e3).view(Times)
+    out.cpu = np.array(cpu) * 1e3
+    return out
 
 
 def row(stage, n, t_ti, t_ref, ref_name, parity):
     med_t, med_r = np.median(t_ti), np.median(t_ref)
-    return (f"| {stage} | {n} | {med_t:.2f} | {np.percentile(t_ti, 95):.2f} | {ref_name} | {med_r:.2f} | "
+    cpu = f"{np.median(t_ti.cpu):.2f}" if hasattr(t_ti, "cpu") else "-"
+    return (f"| {stage} | {n} | {med_t:.2f} | {np.percentile(t_ti, 95):.2f} | {cpu} | {ref_name} | {med_r:.2f} | "
             f"{np.percentile(t_ref, 95):.2f} | {med_r / med_t:.1f}x | {parity} |")
 
 
@@ -75,15 +83,18 @@ def bench_size(n, maps, cfg, rng, reps, lu, ti):
     fresh = {b: VoxelMap(cfg.map, cfg.lidar, backend=b) for b in ("taichi", "numpy")}
 
     def ins(backend, k):  # insert into an emptied map (clearing is not timed)
-        times = []
+        wall, cpu = [], []
         for _ in range(k + 1):
             fresh[backend].clear()
             runtime.sync()
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             fresh[backend].insert(cloud, np.zeros(3))
             runtime.sync()
-            times.append(time.perf_counter() - t0)
-        return np.array(times[1:]) * 1e3
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        out = (np.array(wall[1:]) * 1e3).view(Times)
+        out.cpu = np.array(cpu[1:]) * 1e3
+        return out
     t_ti, t_np = ins("taichi", reps), ins("numpy", ref_reps)
     same = np.array_equal(fresh["taichi"].points(), fresh["numpy"].points())
     lines.append(row("insert (+downsample)", n, t_ti, t_np, "NumPy ref", "identical" if same else "DIFFERENT"))
@@ -158,9 +169,11 @@ def main(argv=None) -> int:
     head = [f"# Kernel benchmark ({used}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
             f"load average {os.getloadavg()[0]:.1f})", "",
             f"Map: {maps[0].num_points} points in {maps[0].num_voxels} voxels (0.5 m, <= 20 per voxel). "
-            "ms per call, median / p95 after warm-up; ratio = reference median / Taichi median.", "",
-            "| stage | N | Taichi ms | p95 | reference | ref ms | p95 | ratio | parity |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            "Wall ms per call, median / p95 after warm-up; 'cpu' = median process CPU ms per call "
+            "(all threads; on a loaded machine wall >> cpu / threads); ratio = reference median / "
+            "Taichi median (wall).", "",
+            "| stage | N | Taichi ms | p95 | cpu | reference | ref ms | p95 | ratio | parity |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     lines = []
     for n in args.sizes:
         lines += bench_size(n, maps, cfg, rng, args.reps, lu, ti)

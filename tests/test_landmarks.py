@@ -216,16 +216,16 @@ def test_outlier_track_and_point_behind_are_rejected():
     assert sum(mgr.landmarks[i].status == "triangulated" for i in good) >= 0.9 * len(good)
 
 
-def test_memory_is_bounded_on_a_long_run():
-    """Short-lived tracks for 400 frames: the window, the store and the observations stay bounded."""
-    rng = np.random.default_rng(7)
-    cfg = CameraConfig(landmark_max_unseen_frames=10, max_landmarks=400)
+def _long_run(cfg, frames=400, seed=7):
+    """Tracks that live 7 frames (80 at a time), a keyframe every 2nd frame; returns the manager,
+    the largest store size seen and the number of tracks created."""
+    rng = np.random.default_rng(seed)
     mgr = LandmarkManager(CAM, cfg, window_keyframes=5)
-    next_id, live = 0, {}
-    for k in range(400):
+    next_id, live, biggest = 0, {}, 0
+    for k in range(frames):
         R, t = _look(0.002 * k), np.array([0.0, 0.05 * k, 0.0])
         for i in [i for i, (_, born) in live.items() if k - born > 6]:
-            del live[i]                              # tracks live 7 frames
+            del live[i]
         while len(live) < 80:
             live[next_id] = (np.array([rng.uniform(4, 9), t[1] + rng.uniform(-2, 2), rng.uniform(-1.5, 1.5)]), k)
             next_id += 1
@@ -234,11 +234,19 @@ def test_memory_is_bounded_on_a_long_run():
         ok = CAM.in_image(px, 2.0)
         mgr.add_frame(_frame(k, ids[ok], px[ok], k % 2 == 0), R, t)
         assert len(mgr.window) <= 5
-        # a landmark is dropped at most 7 (alive) + 10 (unseen) frames after its birth, and the 80
-        # tracks are born in generations every 7 frames: at most 3 generations are ever stored
-        assert len(mgr) <= 3 * 80
-    assert next_id > 3000
+        biggest = max(biggest, len(mgr))
+    return mgr, biggest, next_id
+
+
+def test_memory_is_bounded_on_a_long_run():
+    mgr, biggest, created = _long_run(CameraConfig(landmark_max_unseen_frames=10, max_landmarks=400))
+    # a landmark is dropped at most 7 (alive) + 10 (unseen) frames after its birth, and the 80
+    # tracks are born in generations every 7 frames: at most 3 generations are ever stored
+    assert created > 3000 and biggest <= 3 * 80
     assert sum(lm.status == "triangulated" for lm in mgr.landmarks.values()) > 20
+    # with a long unseen limit the capacity bound takes over
+    _, biggest, _ = _long_run(CameraConfig(landmark_max_unseen_frames=1000, max_landmarks=100), frames=100)
+    assert biggest <= 100
 
 
 # ---- real images: EuRoC V1_01 with ground-truth poses ----------------------------------------------

@@ -96,7 +96,6 @@ def test_parity_on_real_scans(ti_cpu, scans):
     np.testing.assert_array_equal(maps[0].points(), maps[1].points())
 
 
-@pytest.mark.slow
 def test_scan_to_map_registration(ti_cpu, scans):
     cfg = config()
     vmap = VoxelMap(cfg.map, cfg.lidar)

@@ -69,7 +69,7 @@ def test_ids_stable_unique_and_budget_and_spacing_respected(big_texture):
         x0, y0 = 4 * k, 3 * k
         f = tr.track(0.05 * k, np.ascontiguousarray(big_texture[y0:y0 + H, x0:x0 + W]))
         frames.append(f)
-        assert len(f) <= 120 and len(np.unique(f.ids)) == len(f)
+        assert len(f) <= 120 and np.all(np.diff(f.ids) > 0)       # unique and ascending
         d = np.linalg.norm(f.px[:, None] - f.px[None], axis=2) + np.eye(len(f)) * 1e9
         assert d.min() >= 25.0 - 1.0                     # spacing (1 px slack for rounding of the mask)
         new = set(f.new_ids.tolist())
@@ -129,6 +129,7 @@ def test_ransac_rejects_correspondences_off_their_epipolar_lines():
     far = out & (dist > 3.0)
     assert far.sum() >= 30
     assert inl[far].mean() <= 0.05 and inl[~out].mean() >= 0.95
+    assert np.array_equal(ransac_inliers(xy0, xy1, 1.0 / 430.0), inl)      # deterministic
     assert ransac_inliers(xy0, xy0 + 1e-5, 1.0 / 430.0).all()          # no motion: nothing to test
 
 
@@ -158,7 +159,16 @@ def test_fast_detector_budget_and_spacing():
     d = np.linalg.norm(f.px[:, None] - f.px[None], axis=2) + np.eye(len(f)) * 1e9
     assert d.min() >= 19.0
     cells = np.minimum((f.px[:, 1] * 6 / H).astype(int), 5) * 8 + np.minimum((f.px[:, 0] * 8 / W).astype(int), 7)
-    assert np.bincount(cells, minlength=48).max() <= int(np.ceil(150 / 48))   # the grid spreads them
+    per_cell = np.bincount(cells, minlength=48)
+    # uniform texture: pass 1 (every cell up to its share ceil(150 / 48) = 4) fills the budget
+    assert per_cell.max() <= 4 and (per_cell > 0).sum() >= 40
+
+
+def test_budget_of_flat_cells_goes_to_textured_ones():
+    img = band_limited(6)
+    img[:, : W // 2] = 100                               # left half flat: no corners there
+    f = FeatureTracker(PINHOLE, CameraConfig(max_features=120, min_feature_dist_px=15.0)).track(0.0, img)
+    assert len(f) == 120 and (f.px[:, 0] > W // 2 - 5).all()
 
 
 def test_flat_image_gives_no_features_and_bad_input_is_typed():

@@ -13,9 +13,18 @@ Policies (identical in both backends, see map/common.py and kernels/voxel_hash.p
   stored content is a deterministic function of the inputs).
 - Capacity is bounded by `map.capacity_voxels`: `evict_far` drops voxels farther than
   `map.evict_radius_m`; before an insert that would pass load factor 0.7 the farthest voxels are
-  evicted first (down to 0.6); past 0.8 new voxels are refused and counted. The Taichi table marks
-  evicted slots as tombstones and rebuilds (re-hashes the live voxels) when live + tombstones
-  would pass 0.8 of the capacity, so memory stays flat on long runs.
+  evicted first (down to 0.6); past 0.8 new voxels are refused and counted. Device memory is
+  allocated once: a voxel pool of `capacity_voxels` x `points_per_voxel` f32 points (48 MB at the
+  defaults) and a hash table of 2^ceil(log2(2 capacity)) 16-byte slots (8 MB). The table marks
+  evicted slots as tombstones (reused by later claims) and is rebuilt (the live voxels re-hashed
+  in pool order, no host round trip) when live + tombstones + batch would pass half its slots.
+- kNN ranks candidates by f32 squared distance (the points are f32), ties keep the earlier
+  candidate (own voxel first, then the face neighbours -x, +x, -y, +y, -z, +z, then the rest).
+- The fused pass visits the points sorted by voxel (cached while the same scan is passed again,
+  as the ESIKF does on every iteration); this saves 15-30 % of the pass on the CPU. Sums are f64 partials
+  over fixed chunks, added in chunk order: repeatable bit for bit.
+- Backends: Taichi cpu and cuda; vulkan needs a device with shaderFloat64; metal has no f64 and
+  is not supported (use backend="numpy" there).
 """
 from __future__ import annotations
 
@@ -334,10 +343,12 @@ class TaichiVoxelMap:
 
     def _voxel_order(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The points sorted by voxel key (memory locality: neighbouring queries share voxels,
-        which halves the pass on the CPU) and the permutation. The ESIKF passes the same scan on
-        every iteration, so the order is cached and reused while the points are unchanged."""
+        which saves 15-30 % of the pass on the CPU) and the permutation. The ESIKF passes the
+        same scan on every iteration, so the order is cached while the points are unchanged
+        (checked by value, ~30 us for 20k points, against a private copy)."""
         last = self._order_cache
-        if last is not None and last[0].shape == pts.shape and np.array_equal(last[0], pts, equal_nan=True):
+        if (last is not None and last[0].shape == pts.shape
+                and np.array_equal(last[0], pts, equal_nan=True)):
             return last[1], last[2]
         keys, _ = voxel_keys(pts, self.params.voxel_size_m)
         perm = np.argsort(pack_keys(keys), kind="stable")

@@ -28,7 +28,6 @@ for landmark_max_unseen_frames frames are dropped, and at most max_landmarks are
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional

@@ -60,13 +60,15 @@ def to_gray(image: np.ndarray, encoding: str = "mono8") -> np.ndarray:
 
 @dataclass(frozen=True)
 class TrackFrame:
-    """Features of one image. Arrays are aligned (N rows); `ids` are stable across frames.
+    """Features of one image. Arrays are aligned (N rows); `ids` are stable across frames and
+    ascending (surviving tracks first, in their old order, then the new ones).
 
     px: distorted pixel coordinates (N, 2); xy: undistorted normalised coordinates (N, 2);
     velocity: d xy / dt (N, 2) in 1/s against the previous frame (0 for new tracks);
     track_len: frames in which the track was seen, this one included; is_new: detected here.
     parallax_px: mean parallax of the tracks shared with the last keyframe (px, before this
-    frame's keyframe decision). timings_ms: detect, klt, ransac, total.
+    frame's keyframe decision). timings_ms: klt (forward + backward), ransac, detect (spacing +
+    detection), total (the whole call), in ms.
     """
 
     stamp_s: float
@@ -158,7 +160,9 @@ class FeatureTracker:
         new_px = self._detect(img, px)
         t_end = time.perf_counter()
         frame = self._assemble(stamp_s, ids, px, xy, vel, length, new_px, counts)
-        self._prev_img, self._prev_stamp = img, float(stamp_s)
+        # keep our own copy: the caller may reuse its image buffer
+        self._prev_img = img if img is not gray else img.copy()
+        self._prev_stamp = float(stamp_s)
         timings = {"klt": (t_ransac - t_klt) * 1e3, "ransac": (t_det - t_ransac) * 1e3,
                    "detect": (t_end - t_det) * 1e3, "total": (time.perf_counter() - t0) * 1e3}
         object.__setattr__(frame, "timings_ms", timings)
@@ -238,6 +242,8 @@ class FeatureTracker:
         r = max(1, int(round(self.cfg.min_feature_dist_px)))
         for u, v in np.round(px).astype(int):
             cv2.circle(mask, (int(u), int(v)), r, 0, -1)
+        b = int(self.cfg.klt_window_px) // 2 + 1               # KLT window inside the image
+        mask[:b], mask[-b:], mask[:, :b], mask[:, -b:] = 0, 0, 0, 0
         cand = self._candidates(img, mask)                   # strongest first
         if not len(cand):
             return np.zeros((0, 2))
