@@ -7,7 +7,8 @@ set (20 Hz 640x512 camera + 10 Hz LiDAR) on the chosen backend:
     python3 benchmarks/bench_sim_raycast.py --threads 2 --world tunnel
     python3 benchmarks/bench_sim_raycast.py --arch cuda
 
-Poses are spread along the world's waypoints (camera looking along the path); the LiDAR pose
+Camera rows: the tiled pass (default) and, for comparison, the grid walk for every pixel (same
+image). Poses are spread along the world's waypoints (camera looking along the path); the LiDAR pose
 moves along the path at 1.3 m/s with per-point pose evaluation, as in the simulator.
 Besides wall-clock time the table gives the process CPU time per call (all threads together),
 which is less disturbed by other processes on a shared machine: on an idle machine with T
@@ -99,15 +100,16 @@ def main() -> None:
     t = time.perf_counter()
     cam.render(rc, *_frame(wp, 0), rng)
     first_ms = (time.perf_counter() - t) * 1e3
-    for enc in ("mono8", "bgr8"):
-        cam.render(rc, *_frame(wp, 0), rng, encoding=enc)
+    for enc, method in (("mono8", "tiles"), ("bgr8", "tiles"), ("bgr8", "grid")):
+        cam.render(rc, *_frame(wp, 0), rng, encoding=enc, method=method)
         ms = []
         for k in ks:
             R, p = _frame(wp, int(k))
             with _Timer() as tm:
-                cam.render(rc, R, p, rng, encoding=enc)
+                cam.render(rc, R, p, rng, encoding=enc, method=method)
             ms.append((tm.wall_ms, tm.cpu_ms))
-        rows.append((f"camera {cam.width}x{cam.height} {enc}", ms))
+        rows.append((f"camera {cam.width}x{cam.height} {enc}" + (" (grid walk per pixel)" if method == "grid"
+                                                                  else " (tiled)"), ms))
 
     # 2. LiDAR scans with per-point poses along the path
     pose_fn, duration_s = _lidar_pose_fn(wp)
@@ -142,7 +144,7 @@ def main() -> None:
     for name, ms in rows:
         print(f"| {name} | {_stats(ms)} |")
     cam_ms = np.median([s[0] for s in rows[1][1]])  # bgr8, the simulator's default encoding
-    lid_ms = np.median([s[0] for s in rows[2][1]])
+    lid_ms = np.median([s[0] for s in rows[3][1]])
     per_s = 20 * cam_ms + 10 * lid_ms
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"\nDefault sensor set (20 Hz bgr8 camera + 10 Hz {models[0]}): {per_s:.0f} ms wall per simulated "

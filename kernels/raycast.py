@@ -17,11 +17,14 @@ Empty-space skipping: in an empty cell whose nearest non-empty cell is k >= 2 ce
 (Chebyshev), every point within (k - 1) * min(h) of the cell entry point is in empty cells, so the
 walk jumps that far along the ray and restarts the DDA there (sky and open-air rays).
 Quads are two-sided. Geometry is f64 (LiDAR points must lie on surfaces to < 1e-4 m at 100 m
-ranges); textures are f32. Texture kinds and formulas mirror r2live_ti/sim/textures.py exactly
+ranges; the camera keeps f64 too, so its tiled pass and the grid walk agree pixel for pixel, and
+f32 would not be faster on a scalar CPU path); textures are f32. Texture kinds and formulas mirror r2live_ti/sim/textures.py exactly
 (the NumPy reference; the parity test compares them).
 
-Kernels: `cast_rays` (generic: origins + directions, used by the LiDAR) and `render_pinhole`
-(fused camera pass: per-pixel ray table, pose, trace, shade, vignetting, sensor noise, uint8).
+Kernels: `cast_rays` (generic: origins + directions, used by the LiDAR) and the camera pass
+`cull_super` -> `cull_tiles` -> `render_tiled` (per-pixel ray table in tiles, frustum-culled
+depth-ordered candidate lists per tile, shade, vignetting, sensor noise, uint8; see the section
+"Camera" below).
 """
 import taichi as ti
 
@@ -379,44 +382,223 @@ def _to_dn(x: ti.f32) -> ti.u8:
     return ti.cast(ti.min(ti.max(ti.floor(x + 0.5), 0.0), 255.0), ti.u8)
 
 
-@ti.kernel
-def render_pinhole(geo: ti.types.ndarray(dtype=ti.f64, ndim=2), texf: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   texi: ti.types.ndarray(dtype=ti.i32, ndim=2), cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                   items: ti.types.ndarray(dtype=ti.i32, ndim=1), skip: ti.types.ndarray(dtype=ti.i32, ndim=1),
-              gridf: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                   gridi: ti.types.ndarray(dtype=ti.i32, ndim=1), rays_c: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   pose: ti.types.ndarray(dtype=ti.f64, ndim=1), shading: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                   max_range: ti.f64, seed: ti.i32, colour: ti.template(),
-                   out: ti.types.ndarray(dtype=ti.u8, ndim=1)):
-    """Fused camera pass over the pixel ray table (unit rays in C, row-major pixels).
+# --------------------------------------------------------------------------------------------
+# Camera: tiled frustum culling + depth-ordered candidate lists (exact, no grid walk per pixel)
+# --------------------------------------------------------------------------------------------
+# The pixels of a ray table are grouped into tiles of TILE_RAYS rays (16 x 16 pixel blocks of an
+# image), tiles into super-tiles of SUPER_TILES tiles. Every (super-)tile has a cone (axis in C,
+# half-angle with a margin) that contains all of its rays. Per frame:
+# 1. the host sorts the quads by their distance from the camera centre (`lb`, a lower bound of any
+#    hit distance) and packs per-frame constants (QS_* columns below);
+# 2. `cull_super` keeps, per super-tile, the quads whose bounding sphere meets its cone;
+# 3. `cull_tiles` filters a super-tile's list per tile and sorts it by a per-tile lower bound of
+#    the hit distance, max(lb, plane distance / max cos(angle between the tile's rays and the
+#    plane normal)); quads whose plane faces away from every ray of the tile are dropped;
+# 4. `render_tiled` tests each pixel's ray against its tile's list in that order and stops at the
+#    first quad whose bound is beyond the nearest hit so far. Culling is conservative, so the hit
+#    is the same nearest quad the grid walk finds. Tiles whose list overflows, or whose cone is too
+#    wide for the sphere-cone test, fall back to the grid walk (`trace`).
+TILE_SHIFT = 8  # log2 rays per tile (16 x 16)
+TILE_RAYS = 1 << TILE_SHIFT
+SUPER_SHIFT = 4  # log2 tiles per super-tile (4 x 4 tiles = 64 x 64 pixels)
+# per-frame quad table columns (f64), rows sorted by QS_LB
+QS_N, QS_U, QS_V, QS_SIZE, QS_PLANE, QS_A0, QS_B0, QS_LB, QS_ID, QS_SPHERE = 0, 3, 6, 9, 11, 12, 13, 14, 15, 16
+QS_COLS = 20
+# cone table columns (f64): axis in C (3), cos, sin, 1 / sin of the half-angle, wide flag
+CONE_COLS = 7
 
+
+@ti.func
+def _rotate(pose: ti.template(), v: vec3d) -> vec3d:
+    """R_GC v with R_GC row-major in pose[0:9]."""
+    return vec3d(pose[0] * v[0] + pose[1] * v[1] + pose[2] * v[2],
+                 pose[3] * v[0] + pose[4] * v[1] + pose[5] * v[2],
+                 pose[6] * v[0] + pose[7] * v[1] + pose[8] * v[2])
+
+
+@ti.func
+def _sphere_meets_cone(qs: ti.template(), j: ti.i32, o: vec3d, a: vec3d, cos_t: ti.f64, sin_t: ti.f64,
+                       inv_sin: ti.f64) -> ti.i32:
+    """Bounding sphere of quad j meets the cone (apex o, unit axis a, half-angle < 90 deg)?
+    (Eberly's sphere-cone test: the cone's apex is moved back by r / sin so the sphere centre
+    test is exact, then the region behind the apex is resolved by the distance to the apex.)"""
+    c = vec3d(qs[j, QS_SPHERE], qs[j, QS_SPHERE + 1], qs[j, QS_SPHERE + 2])
+    r = qs[j, QS_SPHERE + 3]
+    dd = c - o
+    dist = dd.norm()
+    keep = 0
+    if dist <= r:
+        keep = 1
+    else:
+        dm = dd + (r * inv_sin) * a
+        if a.dot(dm) >= dm.norm() * cos_t:
+            keep = 1
+            if -a.dot(dd) >= dist * sin_t:
+                keep = 0  # behind the apex and not containing it (dist > r)
+    return keep
+
+
+@ti.func
+def _tile_bound(qs: ti.template(), j: ti.i32, a: vec3d, cos_t: ti.f64, sin_t: ti.f64) -> ti.f64:
+    """Lower bound of the hit distance of any ray of the cone on quad j; -1 when no ray of the
+    cone can hit the quad's plane from the front of its travel (plane behind every ray)."""
+    s_pl = qs[j, QS_PLANE]  # n . (corner - o): signed distance of the plane along n
+    nrm = vec3d(qs[j, QS_N], qs[j, QS_N + 1], qs[j, QS_N + 2])
+    if s_pl < 0:
+        nrm = -nrm
+    h = ti.abs(s_pl)
+    cphi = ti.min(ti.max(nrm.dot(a), -1.0), 1.0)
+    sphi = ti.sqrt(ti.max(1.0 - cphi * cphi, 0.0))
+    cmax = ti.cast(1.0, ti.f64)  # max over the cone of cos(ray, nrm) = cos(max(0, phi - theta))
+    if cphi < cos_t:
+        cmax = cphi * cos_t + sphi * sin_t
+    key = qs[j, QS_LB]
+    if h > 1e-6:
+        if cmax <= 1e-12:
+            key = -1.0
+        else:
+            key = ti.max(key, h / cmax * (1.0 - 1e-9) - 1e-6)
+    return key
+
+
+@ti.kernel
+def cull_super(qs: ti.types.ndarray(dtype=ti.f64, ndim=2), cones: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               pose: ti.types.ndarray(dtype=ti.f64, ndim=1), max_range: ti.f64,
+               lists: ti.types.ndarray(dtype=ti.i32, ndim=2), counts: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    """Per super-tile: rows j of qs (in qs order) whose bounding sphere meets the cone; a wide
+    cone keeps every row. counts > lists.shape[1] means overflow."""
+    o = vec3d(pose[9], pose[10], pose[11])
+    cap = lists.shape[1]
+    for s in range(cones.shape[0]):
+        a = _rotate(pose, vec3d(cones[s, 0], cones[s, 1], cones[s, 2]))
+        wide = cones[s, 6] > 0
+        n = 0
+        for j in range(qs.shape[0]):
+            if qs[j, QS_LB] >= max_range:
+                break
+            if wide or _sphere_meets_cone(qs, j, o, a, cones[s, 3], cones[s, 4], cones[s, 5]) == 1:
+                if n < cap:
+                    lists[s, n] = j
+                n += 1
+        counts[s] = n
+
+
+@ti.kernel
+def cull_tiles(qs: ti.types.ndarray(dtype=ti.f64, ndim=2), cones: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               pose: ti.types.ndarray(dtype=ti.f64, ndim=1), max_range: ti.f64,
+               super_lists: ti.types.ndarray(dtype=ti.i32, ndim=2), super_counts: ti.types.ndarray(dtype=ti.i32, ndim=1),
+               lists: ti.types.ndarray(dtype=ti.i32, ndim=2), keys: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               counts: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    """Per tile: the super-tile's candidates that meet the tile's cone, sorted by the tile's hit
+    distance bound (insertion sort; ties keep qs order). counts > lists.shape[1] means "use the
+    grid walk" (overflow, wide cone or an overflowing super-tile)."""
+    o = vec3d(pose[9], pose[10], pose[11])
+    cap = lists.shape[1]
+    for tile in range(cones.shape[0]):
+        s = tile >> SUPER_SHIFT
+        n = 0
+        if cones[tile, 6] > 0 or super_counts[s] > super_lists.shape[1]:
+            n = cap + 1
+        elif cones[tile, 6] == 0:  # (< 0: an empty padding tile)
+            a = _rotate(pose, vec3d(cones[tile, 0], cones[tile, 1], cones[tile, 2]))
+            cos_t, sin_t, inv_sin = cones[tile, 3], cones[tile, 4], cones[tile, 5]
+            for k in range(super_counts[s]):
+                j = super_lists[s, k]
+                if _sphere_meets_cone(qs, j, o, a, cos_t, sin_t, inv_sin) == 1:
+                    key = _tile_bound(qs, j, a, cos_t, sin_t)
+                    if key >= 0.0 and key < max_range:
+                        if n < cap:
+                            m = n
+                            while m > 0 and keys[tile, m - 1] > key:
+                                lists[tile, m] = lists[tile, m - 1]
+                                keys[tile, m] = keys[tile, m - 1]
+                                m -= 1
+                            lists[tile, m] = j
+                            keys[tile, m] = key
+                        n += 1
+        counts[tile] = n
+
+
+@ti.func
+def _nearest_in_list(qs: ti.template(), lists: ti.template(), keys: ti.template(), tile: ti.i32, n: ti.i32,
+                     d: vec3d, tmin: ti.f64, tmax: ti.f64):
+    """Nearest hit among the tile's candidates (same rectangle test as _test_cell, with the
+    per-frame constants: t = plane / (n . d), a = a0 + t (u . d), b = b0 + t (v . d))."""
+    best, sid = tmax, -1
+    for k in range(n):
+        if keys[tile, k] >= best:
+            break
+        j = lists[tile, k]
+        den = qs[j, QS_N] * d[0] + qs[j, QS_N + 1] * d[1] + qs[j, QS_N + 2] * d[2]
+        if ti.abs(den) > 1e-12:
+            t = qs[j, QS_PLANE] / den
+            if t > tmin and t < best:
+                a = qs[j, QS_A0] + t * (qs[j, QS_U] * d[0] + qs[j, QS_U + 1] * d[1] + qs[j, QS_U + 2] * d[2])
+                b = qs[j, QS_B0] + t * (qs[j, QS_V] * d[0] + qs[j, QS_V + 1] * d[1] + qs[j, QS_V + 2] * d[2])
+                if (a >= -EDGE_EPS_M and a <= qs[j, QS_SIZE] + EDGE_EPS_M
+                        and b >= -EDGE_EPS_M and b <= qs[j, QS_SIZE + 1] + EDGE_EPS_M):
+                    best, sid = t, ti.cast(qs[j, QS_ID], ti.i32)
+    return best, sid
+
+
+@ti.kernel
+def render_tiled(geo: ti.types.ndarray(dtype=ti.f64, ndim=2), texf: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                 texi: ti.types.ndarray(dtype=ti.i32, ndim=2), cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                 items: ti.types.ndarray(dtype=ti.i32, ndim=1), skip: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                 gridf: ti.types.ndarray(dtype=ti.f64, ndim=1), gridi: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                 qs: ti.types.ndarray(dtype=ti.f64, ndim=2), lists: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                 keys: ti.types.ndarray(dtype=ti.f64, ndim=2), counts: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                 order: ti.types.ndarray(dtype=ti.i32, ndim=1), rays_c: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                 pose: ti.types.ndarray(dtype=ti.f64, ndim=1), shading: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                 max_range: ti.f64, seed: ti.i32, colour: ti.template(),
+                 out: ti.types.ndarray(dtype=ti.u8, ndim=1)):
+    """Fused camera pass over the ray table (unit rays in C), visited in tile order.
+
+    order[i] = ray (pixel) index of the i-th ray in tile order (tile = i >> TILE_SHIFT).
     pose = R_GC row-major (9) + p_GC (3). shading = [pixel_angle_rad, light xyz, ambient, sky rgb,
-    exposure, read_sigma_dn, shot_gain, vignette]. Output: mono (P,) or BGR (P*3,) uint8.
-    DN = 255 * exposure * vignette(theta) * albedo * (ambient + (1 - ambient) |n . light|) + noise,
-    noise ~ N(0, read_sigma^2 + shot_gain * DN).
+    exposure, read_sigma_dn, shot_gain, vignette]. Output: mono (P,) or BGR (P*3,) uint8, indexed
+    by ray. DN = 255 * exposure * vignette(theta) * albedo * (ambient + (1 - ambient) |n . light|)
+    + noise, noise ~ N(0, read_sigma^2 + shot_gain * DN).
     """
+    for i in range(order.shape[0]):
+        pix = order[i]
+        if pix >= 0:
+            _render_ray(geo, texf, texi, cell_start, items, skip, gridf, gridi, qs, lists, keys, counts,
+                        rays_c, pose, shading, max_range, seed, colour, out, i >> TILE_SHIFT, pix)
+
+
+@ti.func
+def _render_ray(geo: ti.template(), texf: ti.template(), texi: ti.template(), cell_start: ti.template(),
+                items: ti.template(), skip: ti.template(), gridf: ti.template(), gridi: ti.template(),
+                qs: ti.template(), lists: ti.template(), keys: ti.template(), counts: ti.template(),
+                rays_c: ti.template(), pose: ti.template(), shading: ti.template(), max_range: ti.f64,
+                seed: ti.i32, colour: ti.template(), out: ti.template(), tile: ti.i32, pix: ti.i32):
+    """One pixel of render_tiled: trace (tile list or grid walk), shade, noise, write."""
     o = vec3d(pose[9], pose[10], pose[11])
     light = vec3d(shading[1], shading[2], shading[3])
-    for i in range(rays_c.shape[0]):
-        dc = vec3d(rays_c[i, 0], rays_c[i, 1], rays_c[i, 2])
-        d = vec3d(pose[0] * dc[0] + pose[1] * dc[1] + pose[2] * dc[2],
-                  pose[3] * dc[0] + pose[4] * dc[1] + pose[5] * dc[2],
-                  pose[6] * dc[0] + pose[7] * dc[1] + pose[8] * dc[2])
-        d = d / d.norm()
+    cap = lists.shape[1]
+    dc = vec3d(rays_c[pix, 0], rays_c[pix, 1], rays_c[pix, 2])
+    d = _rotate(pose, dc)
+    d = d / d.norm()
+    t, q = max_range, -1
+    n = counts[tile]
+    if n > cap:
         t, q = trace(geo, cell_start, items, skip, gridf, gridi, o, d, 1e-6, max_range)
-        rad = vec3f(shading[5], shading[6], shading[7])
-        if q >= 0:
-            alb, _cosi = shade_hit(geo, texf, texi, q, o, d, t, shading[0])
-            lam = ti.cast(ti.abs(_row3(geo, q, 9).dot(light)), ti.f32)
-            rad = alb * (shading[4] + (1.0 - shading[4]) * lam)
-        cz = ti.cast(dc[2] / dc.norm(), ti.f32)
-        gain = 255.0 * shading[8] * ((1.0 - shading[11]) + shading[11] * cz * cz * cz * cz)
-        if ti.static(colour):
-            for c in ti.static(range(3)):
-                dn = rad[2 - c] * gain  # BGR order
-                sig = ti.sqrt(shading[9] * shading[9] + shading[10] * ti.max(dn, 0.0))
-                out[i * 3 + c] = _to_dn(dn + sig * _gauss(i, c, seed))
-        else:
-            dn = (0.299 * rad[0] + 0.587 * rad[1] + 0.114 * rad[2]) * gain
+    else:
+        t, q = _nearest_in_list(qs, lists, keys, tile, n, d, 1e-6, max_range)
+    rad = vec3f(shading[5], shading[6], shading[7])
+    if q >= 0:
+        alb, _cosi = shade_hit(geo, texf, texi, q, o, d, t, shading[0])
+        lam = ti.cast(ti.abs(_row3(geo, q, 9).dot(light)), ti.f32)
+        rad = alb * (shading[4] + (1.0 - shading[4]) * lam)
+    cz = ti.cast(dc[2] / dc.norm(), ti.f32)
+    gain = 255.0 * shading[8] * ((1.0 - shading[11]) + shading[11] * cz * cz * cz * cz)
+    if ti.static(colour):
+        for c in ti.static(range(3)):
+            dn = rad[2 - c] * gain  # BGR order
             sig = ti.sqrt(shading[9] * shading[9] + shading[10] * ti.max(dn, 0.0))
-            out[i] = _to_dn(dn + sig * _gauss(i, 0, seed))
+            out[pix * 3 + c] = _to_dn(dn + sig * _gauss(pix, c, seed))
+    else:
+        dn = (0.299 * rad[0] + 0.587 * rad[1] + 0.114 * rad[2]) * gain
+        sig = ti.sqrt(shading[9] * shading[9] + shading[10] * ti.max(dn, 0.0))
+        out[pix] = _to_dn(dn + sig * _gauss(pix, 0, seed))

@@ -130,7 +130,7 @@ class FilterConfig:
     degenerate_min_info: float = param(400.0, "1/m^2", "a frame is flagged degenerate when the smallest eigenvalue of the position part of the LiDAR information block is below this (400 = 5 cm from LiDAR alone)", min=0.0)
     map_evict_every_scans: int = param(10, "scans", "evict map voxels farther than map.evict_radius_m every this many scans (0 = never)", min=0)
     lidar_noise_scale: float = param(1.0, "-", "multiplier on the point-to-plane variances of eq. (15) (accounts for the map-plane uncertainty the point model leaves out)", min=1e-3)
-    lidar_gate_sigmas: float = param(0.0, "-", "adaptive outlier gate: |e| <= this * sqrt(range_noise^2 + predicted pose uncertainty at the point's range), clipped to [lidar_gate_min_m, lidar.max_residual_m]; 0 = use lidar.max_residual_m only", min=0.0)
+    lidar_gate_sigmas: float = param(3.0, "-", "adaptive outlier gate: |e| <= this * sqrt(range_noise^2 + predicted pose uncertainty at the point's range), clipped to [lidar_gate_min_m, lidar.max_residual_m]; 0 = use lidar.max_residual_m only", min=0.0)
     lidar_gate_min_m: float = param(0.05, "m", "smallest adaptive outlier gate", min=0.0)
 
 

@@ -19,7 +19,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import yaml
@@ -114,8 +114,11 @@ def resolve_calibration(source_calibration: dict, cfg: Config) -> dict:
 def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | None = None, *,
         use_camera: bool = True, start_s: float | None = None, end_s: float | None = None,
         on_progress: Callable[[Progress], None] | None = None, stop: threading.Event | None = None,
-        backend: str = "taichi") -> RunResult:
-    """Run the estimator over a recording and write the results folder. Returns the report."""
+        backend: str = "taichi", subscribers: Sequence[Callable] = ()) -> RunResult:
+    """Run the estimator over a recording and write the results folder. Returns the report.
+
+    `subscribers` receive every estimator event (e.g. a live viewer); they must be quick.
+    """
     from .estimator import Estimator  # noqa: PLC0415 - keeps `import r2live_ti.pipeline` light
     from .io.sources import open_source  # noqa: PLC0415
     from .map import VoxelMap  # noqa: PLC0415
@@ -138,7 +141,7 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
 
         state.dense = DenseMap(cfg.map, out / "dense_tiles")
     try:
-        state.loop(start_s, end_s, on_progress, stop)
+        state.loop(start_s, end_s, on_progress, stop, subscribers)
     finally:
         src.close()
         result = _write_results(out, state, calib, cfg, dataset, interrupted=stop.is_set())
@@ -157,7 +160,7 @@ class _RunState:
         self.wall_s = 0.0
         self.last_stamp_s = 0.0
 
-    def loop(self, start_s, end_s, on_progress, stop: threading.Event) -> None:
+    def loop(self, start_s, end_s, on_progress, stop: threading.Event, subscribers=()) -> None:
         t_wall0 = time.perf_counter()
         last_cb = 0.0
         for rec in self.src:
@@ -166,7 +169,8 @@ class _RunState:
             if self.t0_ns is None:
                 self.t0_ns = rec.stamp_ns
                 self.collector = _Collector(self.t0_ns, self.dense)
-                self.est.subscribe(self.collector)
+                for cb in (self.collector, *subscribers):
+                    self.est.subscribe(cb)
             t_s = (rec.stamp_ns - self.t0_ns) * 1e-9
             if start_s is not None and t_s < start_s:
                 continue
@@ -174,13 +178,13 @@ class _RunState:
                 break
             self._feed(rec)
             self.last_stamp_s = t_s
-        if not stop.is_set() and hasattr(self.est, "finish"):
-            self.est.finish()  # scans still waiting for IMU at the end of the data
             now = time.perf_counter()
             if on_progress is not None and now - last_cb > 0.25:
                 last_cb = now
                 on_progress(Progress(t_s, None, now - t_wall0, len(self.collector.stamps_s),
                                      self.collector.health[-1] if self.collector.health else {}))
+        if not stop.is_set() and hasattr(self.est, "finish"):
+            self.est.finish()  # scans still waiting for IMU at the end of the data
         self.wall_s = time.perf_counter() - t_wall0
 
     def _feed(self, rec) -> None:

@@ -3,7 +3,6 @@ calibration and fault metadata, faults where requested, ground truth vs the traj
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import math
 
@@ -14,8 +13,8 @@ from mcap_ros2.decoder import DecoderFactory
 
 from r2live_ti.errors import ConfigError
 from r2live_ti.sim import SCENARIOS, SensorRig, simulate
+from r2live_ti.sim import recording as sim_mod
 
-sim_mod = importlib.import_module("r2live_ti.sim.simulate")
 EPOCH = sim_mod.STAMP_EPOCH_NS
 RIG = SensorRig()
 # a 160 x 128 camera (same field of view) keeps the rendering cost of these tests small
@@ -149,6 +148,42 @@ def test_same_seed_gives_identical_bytes_and_another_seed_does_not(ti_cpu, tmp_p
         digests.append(hashlib.sha256(p.read_bytes()).hexdigest())
     assert digests[0] == digests[1]
     assert digests[0] != digests[2]
+
+
+def test_writer_thread_gives_the_same_bytes_and_codec_choice(ti_cpu, tmp_path):
+    kw = dict(seed=1, duration_s=0.5, rig=SMALL_RIG)
+    a, b = tmp_path / "threaded.mcap", tmp_path / "inline.mcap"
+    sa = simulate("demo", a, writer_thread=True, **kw)
+    sb = simulate("demo", b, writer_thread=False, **kw)
+    assert a.read_bytes() == b.read_bytes()
+    assert sa["compression"] == sb["compression"] == "lz4"  # "auto" with raw images
+    with open(a, "rb") as f:
+        chunks = {c.compression for c in make_reader(f).get_summary().chunk_indexes}
+    assert chunks == {"lz4"}
+    assert simulate("demo", tmp_path / "z.mcap", camera=False, duration_s=0.3)["compression"] == "zstd"
+    st = sa["timings"]
+    assert set(st) == {"imu+truth", "lidar", "camera", "write"}
+    assert all(v["cpu_total_s"] >= 0 and v["count"] > 0 for v in st.values())
+    assert sa["cpu_s"] > 0 and sa["realtime_factor"] > 0
+
+
+def test_an_error_while_writing_reaches_the_caller_and_leaves_no_file(ti_cpu, tmp_path, monkeypatch):
+    from r2live_ti.io.mcap_writer import Ros2McapWriter
+
+    calls = {"n": 0}
+    original = Ros2McapWriter.write
+
+    def failing(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 50:
+            raise OSError("disk full (simulated)")
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Ros2McapWriter, "write", failing)
+    p = tmp_path / "broken.mcap"
+    with pytest.raises(OSError, match="disk full"):
+        simulate("demo", p, duration_s=1.0, rig=SMALL_RIG, writer_thread=True)
+    assert not p.exists() and not (tmp_path / "broken.mcap.tmp").exists()
 
 
 def test_jitter_spinning_lidar_and_no_camera(ti_cpu, tmp_path):

@@ -145,6 +145,7 @@ def test_queue_keeps_every_pose_and_the_latest_health():
     assert b.pose_R.shape == (25, 3, 3)
     assert b.health["n_inliers"] == 24 and b.health["stamp_s"] == pytest.approx(2.4)
     assert json_safe(b.health)["info_pos_eig"] == [1.0, 2.0, 3.0]
+    assert b.progress is not None and b.progress["rtf"] > 0  # from the frames' stamps and arrival times
     assert q.take().empty()  # take() empties the queue
 
 
@@ -253,6 +254,9 @@ def test_display_map_stays_under_its_cap():
         assert dm.num_points <= 20_000
     assert dm.generation >= 1 and dm.decimated > 0 and len(dm.chunks) <= 10
     assert all(c.rgb.shape == c.xyz.shape and c.rgb.dtype == np.uint8 for c in dm.chunks)
+    one = model.DisplayMap()
+    one.add_many([(rng.uniform(0, 1, (10, 3)), None), (rng.uniform(0, 1, (5, 3)), np.full((5, 3), 9, np.uint8))])
+    assert len(one.chunks) == 1 and one.num_points == 15 and (one.chunks[0].rgb[10:] == 9).all()
     many = model.DisplayMap(max_points=10**6, max_chunks=4)
     for _ in range(6):
         many.add(rng.uniform(0, 1, (10, 3)))
@@ -347,17 +351,60 @@ def test_an_unreachable_x_display_is_reported():
         require_display({"DISPLAY": ":9876"})
 
 
+def test_mapper_view_glue(tmp_path, monkeypatch, capsys):
+    import argparse
+
+    import r2live_ti.apps.viewer as viewer_pkg
+    from r2live_ti.apps.mapper import view
+
+    calls = {}
+
+    def fake_view_results(results_dir, **kw):
+        calls.update(kw, results_dir=results_dir)
+        return Path(kw["screenshot"]) if kw["screenshot"] else None
+
+    monkeypatch.setattr(viewer_pkg, "view_results", fake_view_results)
+    ap = argparse.ArgumentParser()
+    view.add_view_arguments(ap)
+    args = ap.parse_args([str(tmp_path), "--screenshot", str(tmp_path / "s.png"), "--exit-after", "2.5",
+                          "--all-at-once", "--color", "height"])
+    assert view.view_command(args) == 0
+    assert calls["results_dir"] == str(tmp_path) and calls["exit_after_s"] == 2.5
+    assert calls["progressive"] is False and calls["color"] == "height" and calls["play"] is False
+    assert f"wrote {tmp_path / 's.png'}" in capsys.readouterr().out
+    run_ap = argparse.ArgumentParser()
+    view.add_live_view_arguments(run_ap)
+    assert view.live_viewer_for(run_ap.parse_args([])) is None
+    view.finish_live_view(None)  # no viewer: nothing to do
+    monkeypatch.setattr(viewer_pkg, "pipeline_accepts_subscribers", lambda *a: False)
+    with pytest.raises(R2liveError, match="subscribers"):
+        view.live_viewer_for(run_ap.parse_args(["--view"]))
+    monkeypatch.setattr(viewer_pkg, "pipeline_accepts_subscribers", lambda *a: True)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(NoDisplayError):
+        view.live_viewer_for(run_ap.parse_args(["--view"]))
+
+
 # ---- real windows under Xvfb --------------------------------------------------------------------
+
+def test_viewer_process_errors_come_back_as_one_line(tmp_path, xvfb, monkeypatch):
+    make_results(tmp_path / "res", n_poses=5)
+    (tmp_path / "res" / "map.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n")
+    monkeypatch.setenv("DISPLAY", xvfb["DISPLAY"])
+    with pytest.raises(ViewerError, match="map.ply.*x, y, z"):
+        view_results(tmp_path / "res", timeout_s=60)
+    with pytest.raises(R2liveError, match=".png or .jpg"):
+        view_results(tmp_path / "res", screenshot=tmp_path / "shot.bmp")
+
 
 @pytest.mark.slow
 def test_view_results_screenshot_shows_the_map(tmp_path, xvfb):
     make_results(tmp_path / "res")
     shot = tmp_path / "shot.png"
     r = _run_py(f"""
-        import argparse
-        from r2live_ti.apps.mapper.view import view_command
-        args = argparse.Namespace(results_dir={str(tmp_path / 'res')!r}, screenshot={str(shot)!r}, exit_after=None)
-        raise SystemExit(view_command(args))
+        from r2live_ti.apps.viewer import view_results
+        print("wrote", view_results({str(tmp_path / 'res')!r}, screenshot={str(shot)!r}, timeout_s=120))
         """, xvfb)
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"wrote {shot}" in r.stdout
@@ -406,3 +453,24 @@ def test_live_viewer_shows_streamed_map_and_exits_cleanly(tmp_path, xvfb):
     # height colouring: both ends of the colour ramp (low and high points) are on screen
     lo, hi = model._RAMP[1], model._RAMP[-2]
     assert _fraction_near(im, lo, 40) > 0.001 and _fraction_near(im, hi, 40) > 0.001
+
+
+@pytest.mark.slow
+def test_closing_the_live_window_stops_the_run(xvfb):
+    r = _run_py("""
+        import threading, time, numpy as np
+        from r2live_ti.apps.viewer import LiveViewer
+        from r2live_ti.estimator.estimator import FrameProcessed
+        stop = threading.Event()
+        v = LiveViewer(exit_after_s=1.0).start()  # the "user" closes the window after 1 s
+        v.bind_stop(stop)
+        t0, k = time.monotonic(), 0
+        while not stop.is_set() and time.monotonic() - t0 < 90:  # the run's loop checks stop
+            v.on_event(FrameProcessed(0.1 * k, 0, np.eye(3), np.array([k, 0.0, 0.0]), np.zeros(3), {}, {}))
+            k += 1
+            time.sleep(0.01)
+        print("STOPPED", stop.is_set(), "RC", v.wait(timeout=30))
+        v.close()
+        """, xvfb)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "STOPPED True RC 0" in r.stdout, r.stdout + r.stderr[-2000:]

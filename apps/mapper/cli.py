@@ -105,6 +105,12 @@ def cmd_run(args) -> int:
     return run_command(args)
 
 
+def cmd_view(args) -> int:
+    from .view import view_command
+
+    return view_command(args)
+
+
 def cmd_export(args) -> int:
     from r2live_ti.io.export.results import export_results
 
@@ -213,7 +219,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--end", type=float, default=None, help="stop at this many seconds into the recording")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _arch_arg(p)
+    from .view import add_live_view_arguments, add_view_arguments
+
+    add_live_view_arguments(p)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("view", help="open a results folder in the desktop viewer")
+    add_view_arguments(p)
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("export", help="re-export the dense map of a results folder (format, voxel, crop)")
     p.add_argument("results", help="results folder of a run")

@@ -63,7 +63,7 @@ def _recording_span_s(path) -> float | None:
 
 
 def execute_run(dataset, out, config, *, arch: str, use_camera: bool, start_s=None, end_s=None,
-                progress: bool = True):
+                progress: bool = True, viewer=None):
     from r2live_ti import pipeline, runtime
     from r2live_ti.config import load_config
 
@@ -72,9 +72,11 @@ def execute_run(dataset, out, config, *, arch: str, use_camera: bool, start_s=No
     total = _recording_span_s(dataset) if progress else None
     bar, update = _progress_bar(progress and sys.stderr.isatty(), total)
     with _stop_on_signals() as stop:
+        kw = dict(use_camera=use_camera, start_s=start_s, end_s=end_s, on_progress=update, stop=stop)
+        if viewer is not None:
+            kw = viewer.pipeline_kwargs(kw)  # subscribes the viewer, chains on_progress, binds stop
         try:
-            result = pipeline.run(dataset, out, cfg, use_camera=use_camera, start_s=start_s, end_s=end_s,
-                                  on_progress=update, stop=stop)
+            result = pipeline.run(dataset, out, cfg, **kw)
         finally:
             if bar is not None:
                 bar.close()
@@ -82,9 +84,17 @@ def execute_run(dataset, out, config, *, arch: str, use_camera: bool, start_s=No
 
 
 def run_command(args) -> int:
-    result = execute_run(args.dataset, args.out, args.config, arch=args.arch, use_camera=not args.no_camera,
-                         start_s=args.start, end_s=args.end, progress=not args.no_progress)
-    print(format_run_summary(result))
+    from .view import finish_live_view, live_viewer_for
+
+    viewer = live_viewer_for(args)  # None without --view; fails fast without a display
+    try:
+        result = execute_run(args.dataset, args.out, args.config, arch=args.arch, use_camera=not args.no_camera,
+                             start_s=args.start, end_s=args.end, progress=not args.no_progress, viewer=viewer)
+        print(format_run_summary(result))
+        finish_live_view(viewer, result)
+    finally:
+        if viewer is not None:
+            viewer.close()
     return 130 if result.interrupted else 0
 
 

@@ -44,6 +44,8 @@ def add_view_arguments(p) -> None:
     p.add_argument("--color", default="auto", choices=["auto", "rgb", "height", "intensity"],
                    help="map colours (auto: the map's colours when it has them, else height)")
     p.add_argument("--max-points", type=int, default=3_000_000, help="display at most this many map points")
+    p.add_argument("--reveal-radius", type=float, default=10.0, metavar="M",
+                   help="the replay reveals a map point once the trajectory came within M metres (default 10)")
 
 
 def add_live_view_arguments(p) -> None:
@@ -61,7 +63,8 @@ def view_command(args) -> int:
     shot = view_results(args.results_dir, screenshot=args.screenshot, exit_after_s=args.exit_after,
                         play=getattr(args, "play", False), speed=getattr(args, "speed", 1.0),
                         progressive=not getattr(args, "all_at_once", False), color=getattr(args, "color", "auto"),
-                        max_points=getattr(args, "max_points", 3_000_000))
+                        max_points=getattr(args, "max_points", 3_000_000),
+                        reveal_radius_m=getattr(args, "reveal_radius", 10.0))
     if shot is not None:
         print(f"wrote {shot}")
     return 0

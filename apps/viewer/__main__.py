@@ -25,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--all-at-once", action="store_true", help="show the whole map during replay")
             p.add_argument("--color", default="auto", choices=["auto", "rgb", "height", "intensity"])
             p.add_argument("--max-points", type=int, default=3_000_000, help="display at most this many map points")
+            p.add_argument("--reveal-radius", type=float, default=10.0,
+                           help="replay reveals a map point once the trajectory came this close (m)")
         else:
             p.add_argument("--title", default="r2live_ti - live")
             p.add_argument("--max-points", type=int, default=2_000_000)
@@ -57,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
             from .model import load_results  # noqa: PLC0415
             from .window import ResultsWindow  # noqa: PLC0415
 
-            data = load_results(args.results_dir, max_points=args.max_points, color_mode=args.color)
+            data = load_results(args.results_dir, max_points=args.max_points, color_mode=args.color,
+                                reveal_radius_m=args.reveal_radius)
             win = ResultsWindow(data, play=args.play, speed=args.speed, progressive=not args.all_at_once, **common)
         else:
             from .window import LiveWindow  # noqa: PLC0415
@@ -66,6 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     except R2liveError as exc:
         print(f"r2live-viewer: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except Exception:  # noqa: BLE001 - once Open3D is up, a normal interpreter exit may crash
+        logging.getLogger("r2live_ti.apps.viewer").exception("the viewer window could not be created")
+        from .window import exit_process  # noqa: PLC0415
+
+        exit_process(1)
     win.run()  # exits the process itself
     return 0
 

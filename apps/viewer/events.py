@@ -15,6 +15,7 @@ protocol messages (see protocol.py).
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -86,6 +87,7 @@ class EventQueue:
         self._lock = threading.Lock()
         self.wake = threading.Event()
         self._reset()
+        self._clock: deque = deque(maxlen=64)  # (stamp_s, wall_s) of recent frames, for a live rtf
         self.stats = {"poses_dropped": 0, "map_points_decimated": 0, "images_replaced": 0, "events": 0}
 
     def _reset(self) -> None:
@@ -112,6 +114,7 @@ class EventQueue:
     def _put_frame(self, ev) -> None:
         item = (float(ev.stamp_s), np.array(ev.p_GI, np.float64).reshape(3), np.array(ev.R_GI, np.float64).reshape(3, 3))
         with self._lock:
+            self._clock.append((item[0], time.perf_counter()))
             self._poses.append(item)
             if len(self._poses) > self.max_poses:
                 self._poses.popleft()
@@ -164,6 +167,13 @@ class EventQueue:
             self._finished = dict(summary or {})
         self.wake.set()
 
+    def _frame_rtf_locked(self) -> dict | None:
+        """Recording seconds per wall second over the recent frames (when the pipeline reports none)."""
+        if len(self._clock) < 2:
+            return None
+        (t0, w0), (t1, w1) = self._clock[0], self._clock[-1]
+        return {"rtf": (t1 - t0) / (w1 - w0), "source": "frames"} if w1 > w0 else None
+
     # ---- consumer side (sender thread) ----------------------------------------------------------
     def take(self) -> Batch:
         with self._lock:
@@ -172,6 +182,8 @@ class EventQueue:
             self._reset()
             stats = dict(self.stats)
             self.wake.clear()
+            if progress is None and poses:
+                progress = self._frame_rtf_locked()
         t = np.array([p[0] for p in poses], np.float64)
         P = np.array([p[1] for p in poses], np.float64).reshape(-1, 3)
         R = np.array([p[2] for p in poses], np.float64).reshape(-1, 3, 3)

@@ -89,14 +89,16 @@ def _raise_for_exit(rc: int, log_file) -> None:
 
 def view_results(results_dir, *, screenshot=None, exit_after_s: float | None = None, play: bool = False,
                  speed: float = 1.0, progressive: bool = True, color: str = "auto",
-                 max_points: int = 3_000_000, point_size: float = 3.0, size: tuple[int, int] = (1280, 800),
-                 timeout_s: float | None = None) -> Path | None:
+                 max_points: int = 3_000_000, reveal_radius_m: float = 10.0, point_size: float = 3.0,
+                 size: tuple[int, int] = (1280, 800), timeout_s: float | None = None) -> Path | None:
     """Open a results folder (map.ply, trajectory.tum, health.csv, report.json) in the viewer window.
 
     Blocks until the window is closed, `exit_after_s` seconds have passed, or - with `screenshot`
     and no `exit_after_s` - the 3D view has been written to `screenshot` (PNG/JPEG). The window
     opens on the whole map and trajectory; Play replays the trajectory (`speed` x real time),
-    revealing the map over time when `progressive`. Returns the screenshot path (or None).
+    revealing the map over time when `progressive` (a point appears once the trajectory has come
+    within `reveal_radius_m` of it; the map file holds no per-point time). Returns the screenshot
+    path (or None).
     Raises NoDisplayError without a display, DatasetError for a folder that is not a results
     folder, ViewerError when the viewer process fails.
     """
@@ -105,11 +107,13 @@ def view_results(results_dir, *, screenshot=None, exit_after_s: float | None = N
         raise DatasetError(f"results folder {d} does not exist; pass the --out folder of a `run`")
     if not (d / "map.ply").is_file() and not (d / "trajectory.tum").is_file():
         raise DatasetError(f"{d} holds neither map.ply nor trajectory.tum; is it a results folder of `run`?")
+    if not reveal_radius_m > 0:
+        raise ConfigError(f"reveal_radius_m must be > 0 m, got {reveal_radius_m}")
     if color not in ("auto", "rgb", "height", "intensity"):
         raise ConfigError(f"color must be auto, rgb, height or intensity, got {color!r}")
     require_display()
     args = ["results", str(d.resolve()), "--speed", repr(float(speed)), "--color", color,
-            "--max-points", str(int(max_points))]
+            "--max-points", str(int(max_points)), "--reveal-radius", repr(float(reveal_radius_m))]
     args += (["--play"] if play else []) + ([] if progressive else ["--all-at-once"])
     args += _common_args(screenshot, exit_after_s, point_size, size)
     proc, log_file = _spawn(args)

@@ -115,15 +115,28 @@ class DisplayMap:
     def num_points(self) -> int:
         return sum(c.xyz.shape[0] for c in self.chunks)
 
+    def _colors(self, xyz: np.ndarray, rgb) -> np.ndarray:
+        if rgb is not None:
+            return np.asarray(rgb, np.uint8).reshape(-1, 3)
+        if self.z_range is None:  # fixed at the first chunk so colours stay stable as the map grows
+            self.z_range = robust_range(xyz[:, 2], 2.0)
+        return ramp_colors(xyz[:, 2], *self.z_range)
+
     def add(self, xyz, rgb=None) -> None:
-        xyz = np.asarray(xyz, np.float32).reshape(-1, 3)
-        if xyz.shape[0] == 0:
+        """Append one chunk (points in G, f32; colours u8 or None = by height)."""
+        self.add_many([(xyz, rgb)])
+
+    def add_many(self, parts: list) -> None:
+        """Append several (xyz, rgb | None) parts as ONE chunk (one GUI geometry)."""
+        xs, cs = [], []
+        for xyz, rgb in parts:
+            xyz = np.asarray(xyz, np.float32).reshape(-1, 3)
+            if xyz.shape[0]:
+                xs.append(xyz)
+                cs.append(self._colors(xyz, rgb))
+        if not xs:
             return
-        if rgb is None:
-            if self.z_range is None:
-                self.z_range = robust_range(xyz[:, 2], 2.0)
-            rgb = ramp_colors(xyz[:, 2], *self.z_range)
-        self.chunks.append(Chunk(self._next_id, xyz, np.asarray(rgb, np.uint8).reshape(-1, 3)))
+        self.chunks.append(Chunk(self._next_id, np.concatenate(xs), np.concatenate(cs)))
         self._next_id += 1
         if self.num_points > self.max_points or len(self.chunks) > self.max_chunks:
             self._merge()
@@ -145,7 +158,7 @@ class DisplayMap:
 
 # ---- progressive reveal ------------------------------------------------------------------------
 
-def reveal_order(xyz: np.ndarray, poses_p: np.ndarray, radius_m: float = 15.0, voxel_m: float = 1.0,
+def reveal_order(xyz: np.ndarray, poses_p: np.ndarray, radius_m: float = 10.0, voxel_m: float = 1.0,
                  spacing_m: float = 0.25) -> np.ndarray:
     """For each map point, the index of the first trajectory pose that plausibly saw it.
 
@@ -277,7 +290,7 @@ class ResultsData:
 
 
 def load_results(results_dir, *, max_points: int = 3_000_000, color_mode: str = "auto",
-                 reveal_radius_m: float = 15.0) -> ResultsData:
+                 reveal_radius_m: float = 10.0) -> ResultsData:
     """Read map.ply, trajectory.tum, health.csv and report.json (each optional, not all absent)."""
     d = Path(results_dir)
     if not d.is_dir():
@@ -393,7 +406,7 @@ def readouts(health: dict | None, *, rtf=None, map_points=None, t_s=None, frame=
     degenerate = h.get("degenerate")
     rows = [("time", _fmt(t_s, ".2f") + " s" if t_s is not None else "-"),
             ("frame", "-" if frame is None else str(frame)),
-            ("LiDAR inliers", _fmt(h.get("n_inliers"), "d") if isinstance(h.get("n_inliers"), int) else _fmt(h.get("n_inliers"), ".0f")),
+            ("LiDAR inliers", _fmt(h.get("n_inliers"), ".0f")),
             ("min eigenvalue", _fmt(h.get("info_min_eig"), ".3g")),
             ("min pos. eigenvalue", _fmt(_pos_min_eig(h), ".3g")),
             ("degenerate", "-" if degenerate is None else ("yes" if degenerate else "no")),

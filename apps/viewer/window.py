@@ -27,7 +27,7 @@ BACKGROUND_RGB = (0.07, 0.08, 0.10)
 TRAJECTORY_RGB = (1.0, 0.55, 0.05)
 _MAX_DELTA_CHUNKS = 24
 _LIVE_REFRESH_S = 0.15
-_SHOT_TIMEOUT_S = 30.0
+_DEADLINE_GRACE_S = 60.0
 _REDRAW_AFTER_CHANGE_S = 0.6
 
 
@@ -61,6 +61,7 @@ class ViewerWindow:
         self._ready = False  # subclasses set it when the scene shows what a screenshot should show
         self._view_fitted = False
         self._map_names: list[str] = []
+        self._arm_deadline()
         self._build_scene(point_size)
         self._build_panel()
         self.window.set_on_layout(self._on_layout)
@@ -68,6 +69,16 @@ class ViewerWindow:
         self.window.set_on_close(self._on_close)
 
     # ---- construction ---------------------------------------------------------------------------
+    def _arm_deadline(self) -> None:
+        """Unattended runs (screenshot / exit_after_s) get a hard deadline that works even while the
+        main thread is stuck inside the renderer: faulthandler's C timer dumps the stacks to stderr
+        and exits with code 1."""
+        if self.screenshot is None and self.exit_after_s is None:
+            return
+        import faulthandler  # noqa: PLC0415
+
+        faulthandler.dump_traceback_later((self.exit_after_s or 0.0) + _DEADLINE_GRACE_S, exit=True)
+
     def _build_scene(self, point_size: float) -> None:
         gui, rendering = self.gui, self.rendering
         self.scene = gui.SceneWidget()
@@ -81,9 +92,16 @@ class ViewerWindow:
         self.mat_line = rendering.MaterialRecord()
         self.mat_line.shader = "unlitLine"
         self.mat_line.line_width = 3.0 * self.window.scaling
-        self.mat_mesh = rendering.MaterialRecord()
-        self.mat_mesh.shader = "defaultUnlit"
+        self.scene.set_on_mouse(self._on_mouse)
+        self._user_camera = False  # set once the user moves the camera: no more automatic fits
+        self._fitted_extent = 0.0
         self.window.add_child(self.scene)
+
+    def _on_mouse(self, event):
+        t = self.gui.MouseEvent.Type
+        if event.type in (t.BUTTON_DOWN, t.WHEEL, t.DRAG):
+            self._user_camera = True
+        return self.gui.Widget.EventCallbackResult.IGNORED  # the default camera controls still run
 
     def _build_panel(self) -> None:
         gui = self.gui
@@ -102,13 +120,12 @@ class ViewerWindow:
         self.panel.add_child(grid)
         self.panel.add_fixed(0.5 * em)
         fit = gui.Button("Fit view")
-        fit.set_on_clicked(self.fit_view)
+        fit.set_on_clicked(self._on_fit)
         self.panel.add_child(fit)
         self.image_title = gui.Label("camera: no images")
         self.panel.add_child(self.image_title)
         self.image = gui.ImageWidget(self.o3d.geometry.Image(np.zeros((2, 2, 3), np.uint8)))
         self.image.visible = False
-        self._image_aspect = 0.75
         self.panel.add_child(self.image)
         self.window.add_child(self.panel)
 
@@ -154,8 +171,12 @@ class ViewerWindow:
     def set_pose(self, R: np.ndarray, p: np.ndarray, size_m: float) -> None:
         sc = self.scene.scene
         if not sc.has_geometry("pose"):
-            frame = self.o3d.geometry.TriangleMesh.create_coordinate_frame(size=float(size_m))
-            sc.add_geometry("pose", frame, self.mat_mesh)
+            # axes as lines: a TriangleMesh frame made render_to_image hang on lavapipe (Open3D 0.20)
+            axes = self.o3d.geometry.LineSet()
+            axes.points = self.o3d.utility.Vector3dVector(np.vstack([np.zeros(3), np.eye(3) * float(size_m)]))
+            axes.lines = self.o3d.utility.Vector2iVector(np.array([[0, 1], [0, 2], [0, 3]]))
+            axes.colors = self.o3d.utility.Vector3dVector(np.eye(3))
+            sc.add_geometry("pose", axes, self.mat_line)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, p
         sc.set_geometry_transform("pose", T)
@@ -172,23 +193,31 @@ class ViewerWindow:
             return
         c = 0.5 * (lo + hi)
         ext = max(float(np.linalg.norm(hi - lo)), 1.0)
+        self._fitted_extent = ext
         bbox = o3d.geometry.AxisAlignedBoundingBox(lo.astype(np.float64), np.maximum(hi, lo + 1e-3).astype(np.float64))
         self.scene.setup_camera(60.0, bbox, c.astype(np.float32))
         eye = c + np.array([-0.45, -0.65, 0.75]) * ext
         self.scene.look_at(c.astype(np.float32), eye.astype(np.float32), np.array([0, 0, 1], np.float32))
         self._view_fitted = True
 
+    def _on_fit(self) -> None:
+        self._user_camera = False
+        self.fit_view()
+
     def set_readouts(self, rows: list[tuple[str, str]]) -> None:
+        relayout = False
         for name, text in rows:
             lab = self._readout_labels.get(name)
             if lab is not None and lab.text != text:
+                relayout |= len(text) > len(lab.text)  # labels are sized at layout time
                 lab.text = text
+        if relayout:
+            self.window.set_needs_layout()
 
     def show_image(self, image: np.ndarray, features: np.ndarray, ids=None, encoding: str = "bgr8",
                    stamp_s: float | None = None) -> None:
         rgb = draw_features(image, features, ids, encoding)
         self.image.update_image(self.o3d.geometry.Image(rgb))
-        self._image_aspect = rgb.shape[0] / max(1, rgb.shape[1])
         first = not self.image.visible
         self.image.visible = True
         t = "" if stamp_s is None else f" t={stamp_s:.2f} s"
@@ -221,39 +250,24 @@ class ViewerWindow:
         return False
 
     def _screenshot_step(self, now: float) -> None:
-        if self._shot_state == "requested":
-            if now - self._shot_t > _SHOT_TIMEOUT_S:
-                log.error("the screenshot was not rendered within %.0f s", _SHOT_TIMEOUT_S)
-                exit_process(1)
-            if now - self._shot_t_req > 2.0:  # no frame rendered for the request: ask again
-                self._request_shot(now)
-            return
-        if self._shot_state != "pending" or not self._ready or self._ticks < 5:
+        if self._shot_state != "pending" or not self._ready or self._ticks < 30 or now - self._t_open < 1.0:
             return
         self._shot_state = "requested"
-        self._shot_t = now
-        self._request_shot(now)
+        fr = self.scene.frame  # the 3D view only (the side panel is not part of the image)
+        img = self.app.render_to_image(self.scene.scene, max(int(fr.width), 64), max(int(fr.height), 64))
+        self._write_shot(img)
 
-    def _request_shot(self, now: float) -> None:
-        self._shot_t_req = now
+    def _write_shot(self, img) -> None:
         path = self.screenshot
-
-        def done(img) -> None:
-            if self._shot_state == "done":
-                return
-            root, ext = os.path.splitext(path)
-            tmp = f"{root}.tmp{ext or '.png'}"
-            if not self.o3d.io.write_image(tmp, img):
-                log.error("could not write the screenshot %s", path)
-                exit_process(1)
-            os.replace(tmp, path)
-            self._shot_state = "done"
-            if self.exit_after_s is None:
-                exit_process(0)
-
-        self.scene.scene.scene.render_to_image(done)
-        self.scene.force_redraw()  # the callback fires after the next rendered frame
-        self.window.post_redraw()
+        root, ext = os.path.splitext(path)
+        tmp = f"{root}.tmp{ext or '.png'}"
+        if not self.o3d.io.write_image(tmp, img):
+            log.error("could not write the screenshot %s", path)
+            exit_process(1)
+        os.replace(tmp, path)
+        self._shot_state = "done"
+        if self.exit_after_s is None:
+            exit_process(0)
 
     def _on_close(self) -> bool:
         exit_process(0)
@@ -285,6 +299,8 @@ class ResultsWindow(ViewerWindow):
             self.fit_view(bounds)
         if play:
             self.playback.play()
+            self._set_slider(self.playback.t)
+            self._refresh()
         self._ready = True
 
     def build_controls(self, panel, em: float) -> None:
@@ -302,7 +318,7 @@ class ResultsWindow(ViewerWindow):
         self.controls.add_child(row)
         self.slider = gui.Slider(gui.Slider.DOUBLE)
         self.slider.set_limits(self.playback.start, max(self.playback.end, self.playback.start + 1e-3))
-        self.slider.double_value = self.playback.t
+        self._set_slider(self.playback.t)
         self.slider.set_on_value_changed(self._on_seek)
         self.controls.add_child(self.slider)
         opts = gui.Horiz(0.3 * em)
@@ -323,14 +339,22 @@ class ResultsWindow(ViewerWindow):
     def _on_play(self) -> None:
         self.playback.toggle()
         self._last = time.monotonic()
+        self._set_slider(self.playback.t)
+        self._refresh()
 
     def _on_step(self, k: int) -> None:
         self.playback.step(k)
+        self._set_slider(self.playback.t)
         self._refresh()
 
+    def _set_slider(self, t: float) -> None:
+        self._slider_value = float(t)
+        self.slider.double_value = float(t)
+
     def _on_seek(self, v: float) -> None:
-        if abs(v - self.playback.t) < 1e-3:  # the echo of a programmatic slider update
+        if abs(v - self._slider_value) < 1e-6:  # the echo of a programmatic update, not the user
             return
+        self._slider_value = float(v)
         self.playback.pause()
         self.playback.seek(v)
         self._refresh()
@@ -347,7 +371,7 @@ class ResultsWindow(ViewerWindow):
         if self.play_button.text != label:
             self.play_button.text = label
         if moved:
-            self.slider.double_value = self.playback.t
+            self._set_slider(self.playback.t)
             return self._refresh()
         return False
 
@@ -422,6 +446,8 @@ class LiveWindow(ViewerWindow):
         with self._lock:
             msgs = list(self._inbox)
             self._inbox.clear()
+        maps = [(m["xyz"], m.get("rgb")) for m in msgs if m["type"] == "map"]
+        self.map.add_many(maps)  # one geometry per refresh, not one per scan
         for m in msgs:
             self._apply(m)
         if self._eof and not self.finished:  # the parent closed the stream without "finished"
@@ -437,8 +463,6 @@ class LiveWindow(ViewerWindow):
             self.poses_p.extend(np.asarray(m["p"]).reshape(-1, 3))
             if len(m["t"]):
                 self.last_R, self.last_p = m["R"][-1], m["p"][-1]
-        elif kind == "map":
-            self.map.add(m["xyz"], m.get("rgb"))
         elif kind == "health":
             self.health = m.get("health") or {}
         elif kind == "progress":
@@ -463,8 +487,11 @@ class LiveWindow(ViewerWindow):
         self.set_trajectory(P)
         if self.last_p is not None:
             self.set_pose(self.last_R, self.last_p, 0.5)
-        if not self._view_fitted and self.map.num_points:
-            self.fit_view()
+        if self.map.num_points and not self._user_camera:
+            bb = self.scene.scene.bounding_box
+            ext = float(np.linalg.norm(np.asarray(bb.max_bound) - np.asarray(bb.min_bound)))
+            if not self._view_fitted or ext > 1.5 * self._fitted_extent:  # the map outgrew the view
+                self.fit_view()
         dropped = self.stats.get("map_points_decimated", 0) + self.map.decimated
         state = "finished" if self.finished else "running"
         self.status.text = f"live: run {state}\n{len(P)} frames" + (f", {dropped:,} map points thinned" if dropped else "")

@@ -76,17 +76,21 @@ def voxel_downsample_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
         return np.arange(n)
     pts = np.asarray(points, np.float64)
     ijk = np.clip(np.floor(pts / voxel_m), -(1 << 20), (1 << 20) - 1).astype(np.int64) + (1 << 20)
-    keys = (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
-    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    cent = np.zeros((counts.size, 3))
-    np.add.at(cent, inv, pts)
-    cent /= counts[:, None]
-    d2 = np.sum((pts - cent[inv]) ** 2, axis=1)
-    order = np.lexsort((np.arange(n), d2, inv))  # by voxel, then distance, then index
-    first = np.ones(n, bool)
-    first[1:] = inv[order][1:] != inv[order][:-1]
-    return np.sort(order[first])
+    keys = (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]  # 21 bits per axis
+    # 1. one stable sort groups the points by voxel (ties keep the input order)
+    order = np.argsort(keys, kind="stable")
+    ks, ps = keys[order], pts[order]
+    new_group = np.r_[True, ks[1:] != ks[:-1]]
+    starts = np.flatnonzero(new_group)
+    grp = np.cumsum(new_group) - 1
+    # 2. voxel centroids and each point's squared distance to its centroid
+    cent = np.add.reduceat(ps, starts, axis=0) / np.diff(np.r_[starts, n])[:, None]
+    dev = ps - cent[grp]
+    d2 = np.einsum("ij,ij->i", dev, dev)
+    # 3. the first point (in sorted = input order) reaching its voxel's minimum distance
+    cand = np.flatnonzero(d2 == np.minimum.reduceat(d2, starts)[grp])
+    first = np.r_[True, grp[cand][1:] != grp[cand][:-1]]
+    return np.sort(order[cand[first]])
 
 
 def cap_indices(n: int, cap: int) -> np.ndarray:

@@ -386,19 +386,22 @@ class Estimator:
         self.counters.degenerate_frames += int(health["degenerate"])
 
     def _map_step(self, pts_I, t_end, health, result, tm) -> None:
+        """Insert the deskewed scan at the updated pose (not after a skipped update unless the map
+        is nearly empty) and evict far voxels every filter.map_evict_every_scans scans.
+        Only the cheap `num_voxels` counter of the map is read per frame."""
         t0 = time.perf_counter()
         nav = self.fs.nav
-        insert = result is None or result.updated or self.map.num_points < 10 * max(1, self.cfg.filter.min_lidar_inliers)
+        insert = result is None or result.updated or self.map.num_voxels < 50
         pts_G = transform_points(nav.R_GI, nav.p_GI, pts_I).astype(np.float32)
         n_ins = int(self.map.insert(pts_G, nav.p_GI)) if insert and pts_G.shape[0] else 0
-        self._map_built = self._map_built or n_ins > 0 or self.map.num_points > 0
+        self._map_built = self._map_built or n_ins > 0
         t1 = time.perf_counter()
         tm["map_insert"] = (t1 - t0) * 1e3
         every = self.cfg.filter.map_evict_every_scans
         if every and (self.counters.scans_processed + 1) % every == 0:
             self.map.evict_far(nav.p_GI)
         tm["evict"] = (time.perf_counter() - t1) * 1e3
-        health.update(n_inserted=n_ins, map_points=int(self.map.num_points), map_voxels=int(self.map.num_voxels))
+        health.update(n_inserted=n_ins, map_voxels=int(self.map.num_voxels))
         if n_ins:
             self._emit(MapUpdated(t_end, pts_G))
 

@@ -10,19 +10,22 @@ which is what cv2.projectPoints computes with dist = (k1, k2, p1, p2) (tested). 
 inverts the distortion with Newton iterations (exact to ~1e-12 in the normalised plane).
 
 Rendering (`CameraModel.render`): every pixel centre is unprojected once into a unit ray in C
-(the table is cached on the RayCaster); each frame the fused kernel rotates the rays into G with
-R_GC, casts them from p_GC, shades the texture albedo with a fixed world light (Lambertian +
+(computed once per camera model and process, uploaded once per RayCaster, with its 16 x 16 pixel
+tiling, see tiles.py); each frame the kernels cull the world's quads per tile, rotate the rays
+into G with R_GC, cast them from p_GC, shade the texture albedo with a fixed world light (Lambertian +
 ambient, so appearance does not depend on the viewpoint), applies exposure, cos^4 vignetting and
 sensor noise (read noise + photon noise, seeded from `rng`) and writes mono8 or bgr8.
 """
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..errors import ConfigError
+from . import tiles
 from .raycast import RayCaster, Shading
 
 log = logging.getLogger(__name__)
@@ -136,11 +139,13 @@ class CameraModel:
 
     # 3. rendering --------------------------------------------------------------------------
     def render(self, caster: RayCaster, R_GC, p_GC, rng: np.random.Generator, exposure: float = 1.0,
-               *, encoding: str = "mono8", noise: bool = True) -> np.ndarray:
+               *, encoding: str = "mono8", noise: bool = True, method: str = "tiles") -> np.ndarray:
         """Render the world seen from pose (R_GC, p_GC): uint8 (H, W) mono8 or (H, W, 3) bgr8.
 
         `exposure` scales the brightness (1.0 = nominal, < 1 darker); `noise=False` gives the
-        noise-free image. One integer is drawn from `rng` per frame (noise seed).
+        noise-free image. One integer is drawn from `rng` per frame (noise seed). `method`:
+        "tiles" (culled per-tile candidate lists, default) or "grid" (grid walk per pixel; the
+        same image, slower; for checks and benchmarks).
         """
         if encoding not in ("mono8", "bgr8"):
             raise ConfigError(f"camera encoding must be mono8 or bgr8, got {encoding!r}")
@@ -151,10 +156,25 @@ class CameraModel:
             sh = replace(sh, read_sigma_dn=0.0, shot_gain=0.0)
         key = ("pinhole", self.width, self.height, self.fx, self.fy, self.cx, self.cy,
                self.k1, self.k2, self.p1, self.p2)
-        table = caster.ray_table(key, self.pixel_rays)
-        out = caster.render(table, R_GC, p_GC, sh, seed, colour=encoding == "bgr8", max_range_m=self.max_range_m)
+        table = caster.ray_table(key, lambda: _pixel_rays_f32(self), tiling=lambda: _pixel_tiling(self))
+        out = caster.render(table, R_GC, p_GC, sh, seed, colour=encoding == "bgr8", max_range_m=self.max_range_m,
+                            method=method)
         shape = (self.height, self.width, 3) if encoding == "bgr8" else (self.height, self.width)
         return out.reshape(shape)
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_rays_f32(camera: CameraModel) -> np.ndarray:
+    """camera.pixel_rays() as f32, computed once per camera model and process (read-only)."""
+    rays = camera.pixel_rays().astype(np.float32)
+    rays.setflags(write=False)
+    return rays
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_tiling(camera: CameraModel) -> tiles.Tiling:
+    """The camera kernel's tiling (16 x 16 pixel tiles and their cones) of `_pixel_rays_f32`."""
+    return tiles.build_tiling(_pixel_rays_f32(camera), (camera.width, camera.height))
 
 
 def render(caster: RayCaster, camera: CameraModel, R_GC, p_GC, rng: np.random.Generator,

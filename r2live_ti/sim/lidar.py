@@ -30,7 +30,9 @@ Range noise is Gaussian along the beam (range_noise_m); intensity is a Livox-sty
 """
 from __future__ import annotations
 
+import functools
 import logging
+import math
 from dataclasses import dataclass, replace
 from typing import Callable, NamedTuple
 
@@ -124,19 +126,32 @@ def _dirs(az: np.ndarray, el: np.ndarray) -> np.ndarray:
     return np.stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)], axis=1)
 
 
-def _avia_pattern(spec: LidarSpec, t0_s: float):
-    n = spec.points_per_scan
-    j = np.arange(n)
+@functools.lru_cache(maxsize=8)
+def _avia_phases(spec: LidarSpec) -> tuple:
+    """Scan-independent part of the rosette: offsets, ring, cos/sin of the per-point phases
+    b1 = 2 pi f1 offset + rot, b2 = -2 pi f2 offset + rot (read-only, cached per spec)."""
+    j = np.arange(spec.points_per_scan)
     offs = (j / spec.avia_rate_hz).astype(np.float32)
-    tau = float(t0_s) + offs.astype(np.float64)
     k = (j % spec.avia_channels).astype(np.float64)
     rot = 2.0 * np.pi * k / spec.avia_channels + 0.37 * k
-    a1 = 2.0 * np.pi * spec.avia_f1_hz * tau + rot
-    a2 = -2.0 * np.pi * spec.avia_f2_hz * tau + rot
-    re = 0.5 * (np.cos(a1) + np.cos(a2))
-    im = 0.5 * (np.sin(a1) + np.sin(a2))
+    b1 = 2.0 * np.pi * spec.avia_f1_hz * offs.astype(np.float64) + rot
+    b2 = -2.0 * np.pi * spec.avia_f2_hz * offs.astype(np.float64) + rot
+    out = (offs, (j % spec.avia_channels).astype(np.uint16), np.cos(b1), np.sin(b1), np.cos(b2), np.sin(b2))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+def _avia_pattern(spec: LidarSpec, t0_s: float):
+    # z = 0.5 (exp(i a1) + exp(i a2)), a1 = 2 pi f1 (t0 + offset) + rot = A1 + b1 (angle addition,
+    # so only the scan's start phases A1, A2 need trigonometry per scan)
+    offs, ring, cb1, sb1, cb2, sb2 = _avia_phases(spec)
+    A1, A2 = 2.0 * np.pi * spec.avia_f1_hz * float(t0_s), -2.0 * np.pi * spec.avia_f2_hz * float(t0_s)
+    c1, s1, c2, s2 = math.cos(A1), math.sin(A1), math.cos(A2), math.sin(A2)
+    re = 0.5 * ((c1 * cb1 - s1 * sb1) + (c2 * cb2 - s2 * sb2))
+    im = 0.5 * ((s1 * cb1 + c1 * sb1) + (s2 * cb2 + c2 * sb2))
     half_az, half_el = np.deg2rad(spec.avia_fov_deg[0] / 2), np.deg2rad(spec.avia_fov_deg[1] / 2)
-    return _dirs(half_az * re, half_el * im), offs, (j % spec.avia_channels).astype(np.uint16)
+    return _dirs(half_az * re, half_el * im), offs.copy(), ring.copy()
 
 
 def _spinning_pattern(spec: LidarSpec):

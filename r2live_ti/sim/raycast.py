@@ -6,7 +6,9 @@ per camera model), and offers
 
 - `cast(origins, directions, max_range_m)` -> `RayHits` (t, surface id, albedo RGB, intensity,
   |cos incidence|) for any rays (the LiDAR uses it), and
-- `render(table, R_GC, p_GC, shading, seed, colour)` -> uint8 pixels, the fused camera pass.
+- `render(table, R_GC, p_GC, shading, seed, colour)` -> uint8 pixels, the fused camera pass
+  (tiled: per 16 x 16 pixel tile a frustum-culled, depth-ordered list of candidate quads replaces
+  the grid walk; `method="grid"` forces the grid walk, the same pixels; see sim/tiles.py).
 
 `cast_reference` / `render_reference` are the NumPy references (brute force over all quads, no
 grid), used by the parity tests and usable as a slow fallback on a few thousand rays.
@@ -22,6 +24,7 @@ import numpy as np
 
 from ..errors import ConfigError, RuntimeBackendError
 from . import textures as tx
+from . import tiles
 from .world import World
 
 log = logging.getLogger(__name__)
@@ -148,6 +151,31 @@ def _unit_rows(d: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(d / np.where(n > 0, n, 1.0))
 
 
+TILE_LIST_CAP = 192  # candidates per tile kept (a tile with more uses the grid walk)
+SUPER_LIST_CAP = 4096  # candidates per super-tile kept (more: its tiles use the grid walk)
+
+
+@dataclass(eq=False)
+class RayTable:
+    """Device copy of a camera's unit rays (P, 3) f32 in C with their tiling and scratch lists."""
+
+    rays: object  # ti.ndarray (P, 3) f32
+    order: object  # ti.ndarray, tiles.Tiling.order
+    cones: object
+    super_cones: object
+    lists: object  # (T, TILE_LIST_CAP) i32 rows of the frame's quad table
+    keys: object  # (T, TILE_LIST_CAP) f64 hit-distance bounds
+    counts: object  # (T,) i32
+    grid_counts: object  # (T,) i32 all "overflowing": forces the grid walk
+    super_lists: object
+    super_counts: object
+    num_rays: int
+
+    @property
+    def shape(self) -> tuple:
+        return (self.num_rays, 3)
+
+
 class RayCaster:
     """Taichi ray caster of one world (requires `r2live_ti.runtime.init` first)."""
 
@@ -170,6 +198,10 @@ class RayCaster:
         gridi = np.array(self.grid.dims, np.int32)
         self._data = tuple(self._to_device(a) for a in (geo, texf, texi, self.grid.cell_start,
                                                         self.grid.items, self.grid.skip, gridf, gridi))
+        if (k.TILE_SHIFT, k.SUPER_SHIFT, k.QS_COLS) != (tiles.TILE_SHIFT, tiles.SUPER_SHIFT, tiles.QS_COLS):
+            raise RuntimeBackendError("kernels/raycast.py and sim/tiles.py disagree on the camera tiling")
+        self._quads = tiles.quad_table(world)
+        self._qs = self._to_device(np.zeros((world.num_surfaces, tiles.QS_COLS), np.float64))
         self._tables: dict = {}
         log.debug("ray caster: %d quads, grid %s x %s m, %d entries", world.num_surfaces,
                   self.grid.dims, self.grid.cell_m, self.grid.items.shape[0])
@@ -203,26 +235,58 @@ class RayCaster:
         t[sid < 0] = np.inf
         return RayHits(t, sid, rgb, tx.luminance(rgb), cos)
 
-    def ray_table(self, key, make_rays):
+    def ray_table(self, key, make_rays, *, image_size: tuple | None = None, tiling=None) -> RayTable:
         """Device copy of a camera's per-pixel unit rays (P, 3) f32, cached under `key`.
 
-        `make_rays()` is called only the first time a key is seen (the table is allocated once).
+        `make_rays()` is called only the first time a key is seen (the table and its scratch are
+        allocated once). image_size = (width, height) when the rays are row-major pixels of an
+        image: tiles are then 16 x 16 pixel blocks (else consecutive chunks of the table).
+        `tiling`: a precomputed tiles.Tiling of exactly these rays (or a callable giving it).
         """
         if key not in self._tables:
-            rays = np.asarray(make_rays() if callable(make_rays) else make_rays, np.float32)
-            self._tables[key] = self._to_device(np.ascontiguousarray(rays.reshape(-1, 3)))
+            rays = np.ascontiguousarray(np.asarray(make_rays() if callable(make_rays) else make_rays,
+                                                   np.float32).reshape(-1, 3))
+            tl = tiling() if callable(tiling) else tiling
+            self._tables[key] = self._new_table(rays, tl if tl is not None else tiles.build_tiling(rays, image_size))
         return self._tables[key]
 
-    def render(self, table, R_GC, p_GC, shading: Shading, seed: int, *, colour: bool = False,
-               max_range_m: float = 200.0) -> np.ndarray:
-        """Fused camera pass: uint8 (P,) mono or (P * 3,) BGR for the rays of `table`."""
+    def _new_table(self, rays: np.ndarray, tl: "tiles.Tiling") -> RayTable:
+        n_tiles, n_super = tl.num_tiles, tl.super_cones.shape[0]
+        super_cap = max(1, min(self.world.num_surfaces, SUPER_LIST_CAP))
+        return RayTable(rays=self._to_device(rays), order=self._to_device(tl.order),
+                        cones=self._to_device(tl.cones), super_cones=self._to_device(tl.super_cones),
+                        lists=self._to_device(np.zeros((n_tiles, TILE_LIST_CAP), np.int32)),
+                        keys=self._to_device(np.zeros((n_tiles, TILE_LIST_CAP), np.float64)),
+                        counts=self._to_device(np.zeros(n_tiles, np.int32)),
+                        grid_counts=self._to_device(np.full(n_tiles, TILE_LIST_CAP + 1, np.int32)),
+                        super_lists=self._to_device(np.zeros((n_super, super_cap), np.int32)),
+                        super_counts=self._to_device(np.zeros(n_super, np.int32)), num_rays=rays.shape[0])
+
+    def render(self, table: RayTable, R_GC, p_GC, shading: Shading, seed: int, *, colour: bool = False,
+               max_range_m: float = 200.0, method: str = "tiles") -> np.ndarray:
+        """Fused camera pass: uint8 (P,) mono or (P * 3,) BGR for the rays of `table`.
+
+        method "tiles" (default) culls the quads per tile; "grid" walks the uniform grid for every
+        ray (the same nearest quads; kept for checks and benchmarks).
+        """
         pose = np.concatenate([np.asarray(R_GC, np.float64).reshape(9), np.asarray(p_GC, np.float64).reshape(3)])
         if not np.all(np.isfinite(pose)):
             raise ConfigError(f"camera pose must be finite, got R_GC={np.asarray(R_GC).tolist()}, "
                               f"p_GC={np.asarray(p_GC).tolist()}")
-        out = np.empty(table.shape[0] * (3 if colour else 1), np.uint8)
-        self._k.render_pinhole(*self._data, table, pose, shading.as_array(), float(max_range_m),
-                               int(np.int64(seed) & 0x7FFFFFFF), bool(colour), out)
+        if method not in ("tiles", "grid"):
+            raise ConfigError(f"render method must be 'tiles' or 'grid', got {method!r}")
+        counts = table.grid_counts
+        if method == "tiles":
+            self._qs.from_numpy(tiles.frame_quads(self._quads, pose[9:]))
+            self._k.cull_super(self._qs, table.super_cones, pose, float(max_range_m), table.super_lists,
+                               table.super_counts)
+            self._k.cull_tiles(self._qs, table.cones, pose, float(max_range_m), table.super_lists,
+                               table.super_counts, table.lists, table.keys, table.counts)
+            counts = table.counts
+        out = np.empty(table.num_rays * (3 if colour else 1), np.uint8)
+        self._k.render_tiled(*self._data, self._qs, table.lists, table.keys, counts, table.order, table.rays,
+                             pose, shading.as_array(), float(max_range_m), int(np.int64(seed) & 0x7FFFFFFF),
+                             bool(colour), out)
         return out
 
 

@@ -28,13 +28,21 @@ order (ties: imu, bias, ground truth, lidar, camera) with a bounded reorder buff
 
 Random streams are independent per sensor and per message (numpy SeedSequence([seed, stream, i])),
 so enabling a fault or the camera does not change the other sensors' data.
+
+Speed: messages are encoded, compressed and written by a worker thread while the main thread
+generates the next chunk (the bytes are the same as writing inline); MCAP chunks are lz4 when raw
+images are written ("auto": noisy raw images barely compress, zstd saved ~20 % for ~2x the
+writing CPU), zstd otherwise. The summary reports wall and process-CPU time per stage.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import heapq
 import logging
 import math
+import queue
+import threading
 import time
 from pathlib import Path
 
@@ -68,42 +76,111 @@ def _rng(seed: int, stream: str, index: int = 0) -> np.random.Generator:
 
 
 class _Timings:
-    def __init__(self):
-        self.samples: dict[str, list[float]] = {}
+    """Per-stage wall-clock and process-CPU seconds (all threads of the process, so the CPU time
+    of a Taichi kernel counts every worker thread; CPU time is what a loaded machine disturbs
+    least). Thread-safe: the writer thread adds its own "write" samples."""
 
-    def add(self, stage: str, seconds: float) -> None:
-        self.samples.setdefault(stage, []).append(seconds)
+    def __init__(self):
+        self.samples: dict[str, list[tuple[float, float]]] = {}
+        self._lock = threading.Lock()
+
+    @contextlib.contextmanager
+    def stage(self, name: str, cpu_clock=time.process_time):
+        w0, c0 = time.perf_counter(), cpu_clock()
+        try:
+            yield
+        finally:
+            sample = (time.perf_counter() - w0, cpu_clock() - c0)
+            with self._lock:
+                self.samples.setdefault(name, []).append(sample)
 
     def table(self) -> dict:
+        """{stage: count, median_ms, p95_ms, total_s (wall), cpu_median_ms, cpu_p95_ms, cpu_total_s}."""
         out = {}
-        for k, v in self.samples.items():
-            a = np.asarray(v) * 1e3
-            out[k] = {"count": int(a.size), "median_ms": float(np.median(a)),
-                      "p95_ms": float(np.percentile(a, 95)), "total_s": float(a.sum() * 1e-3)}
+        with self._lock:
+            items = [(k, np.asarray(v) * 1e3) for k, v in self.samples.items()]
+        for k, a in items:
+            w, c = a[:, 0], a[:, 1]
+            out[k] = {"count": int(a.shape[0]), "median_ms": float(np.median(w)),
+                      "p95_ms": float(np.percentile(w, 95)), "total_s": float(w.sum() * 1e-3),
+                      "cpu_median_ms": float(np.median(c)), "cpu_p95_ms": float(np.percentile(c, 95)),
+                      "cpu_total_s": float(c.sum() * 1e-3)}
         return out
 
 
 class _Output:
     """Stamp-ordered writing through a reorder heap: push messages, flush those older than a
-    horizon; entries are (stamp_ns, priority, sequence, write-callable)."""
+    horizon; entries are (stamp_ns, priority, sequence, write-callable).
 
-    def __init__(self, writer: Ros2McapWriter, timings: _Timings):
+    With `threaded=True` the flushed batches are written (CDR encoding, JPEG, compression, file
+    I/O) by one worker thread, in the same order, while the main thread generates the next
+    chunk; the file is byte-identical either way. A bounded queue keeps memory flat, and an error
+    in the worker is raised in the main thread at the next flush or at `close`.
+    """
+
+    def __init__(self, writer: Ros2McapWriter, timings: _Timings, *, threaded: bool = False):
         self.writer, self.timings = writer, timings
         self.heap: list = []
         self.seq = 0
         self.counts: dict[str, int] = {}
+        self._queue: queue.Queue | None = queue.Queue(maxsize=4) if threaded else None
+        self._error: BaseException | None = None
+        self._failed = False  # the worker skips everything after its first error
+        self._thread = None
+        if threaded:
+            self._thread = threading.Thread(target=self._worker, name="r2live-sim-writer", daemon=True)
+            self._thread.start()
 
     def push(self, stamp_ns: int, kind: str, topic: str, fn) -> None:
         heapq.heappush(self.heap, (int(stamp_ns), _PRIO[kind], self.seq, topic, fn))
         self.seq += 1
 
     def flush(self, before_ns: int | None = None) -> None:
-        t0 = time.perf_counter()
+        batch = []
         while self.heap and (before_ns is None or self.heap[0][0] < before_ns):
             _, _, _, topic, fn = heapq.heappop(self.heap)
-            fn()
+            batch.append(fn)
             self.counts[topic] = self.counts.get(topic, 0) + 1
-        self.timings.add("write", time.perf_counter() - t0)
+        self._raise_worker_error()
+        if self._queue is None:
+            self._write(batch)
+        else:
+            self._queue.put(batch)
+
+    def close(self) -> None:
+        """Flush everything and wait for the worker (call before writing the final metadata)."""
+        self.flush(None)
+        self.stop()
+        self._raise_worker_error()
+
+    def stop(self) -> None:
+        """Let the worker finish what is queued and end it (idempotent; raises nothing)."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def _write(self, batch: list) -> None:
+        # the worker's own CPU only (process time would also count the generating main thread)
+        with self.timings.stage("write", time.thread_time if self._queue is not None else time.process_time):
+            for fn in batch:
+                fn()
+
+    def _worker(self) -> None:
+        while True:
+            batch = self._queue.get()
+            if batch is None:
+                return
+            if not self._failed:
+                try:
+                    self._write(batch)
+                except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+                    self._error, self._failed = exc, True
+
+    def _raise_worker_error(self) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
 
 
 @dataclasses.dataclass
@@ -259,9 +336,8 @@ class _Generator:
         return np.arange(j0, max(j0, j1), dtype=np.int64)
 
     def chunk(self, c0: int, c1: int) -> None:
-        t0 = time.perf_counter()
-        self._imu_and_truth(c0, c1)
-        self.t.add("imu+truth", time.perf_counter() - t0)
+        with self.t.stage("imu+truth"):
+            self._imu_and_truth(c0, c1)
         self._lidar(c0, c1)
         if self.ctx.camera:
             self._camera(c0, c1)
@@ -324,9 +400,9 @@ class _Generator:
             jit = int(self._jitter_ns("lidar", 1)[0])
             if self.ctx.faults.lidar_blocked(t_start, t_end):
                 continue
-            tic = time.perf_counter()
-            pts, toff, inten, ring = self.ctx.sensors.scan(self.lidar_pose, t_start, _rng(self.ctx.seed, "lidar", j))
-            self.t.add("lidar", time.perf_counter() - tic)
+            with self.t.stage("lidar"):
+                pts, toff, inten, ring = self.ctx.sensors.scan(self.lidar_pose, t_start,
+                                                               _rng(self.ctx.seed, "lidar", j))
             scan = LidarScan(STAMP_EPOCH_NS + t0_ns + jit, pts, toff, inten, ring, TOPICS["lidar"])
             self._push_record(scan.stamp_ns, "lidar", TOPICS["lidar"], scan, FRAME_IDS["lidar"])
 
@@ -342,14 +418,13 @@ class _Generator:
             t_s = t_ns / 1e9
             jit = int(self._jitter_ns("camera", 1)[0])
             rng = _rng(ctx.seed, "camera", j)
-            tic = time.perf_counter()
-            if ctx.faults.camera_blocked(t_s):
-                img = self._black(rng)
-            else:
-                R_GI, p_GI = ctx.traj.pose([t_s])
-                R_GC, p_GC = R_GI[0] @ rig.R_IC, p_GI[0] + R_GI[0] @ rig.p_IC
-                img = ctx.sensors.image(R_GC, p_GC, rng, self._exposure(t_s, rng))
-            self.t.add("camera", time.perf_counter() - tic)
+            with self.t.stage("camera"):
+                if ctx.faults.camera_blocked(t_s):
+                    img = self._black(rng)
+                else:
+                    R_GI, p_GI = ctx.traj.pose([t_s])
+                    R_GC, p_GC = R_GI[0] @ rig.R_IC, p_GI[0] + R_GI[0] @ rig.p_IC
+                    img = ctx.sensors.image(R_GC, p_GC, rng, self._exposure(t_s, rng))
             enc = "mono8" if img.ndim == 2 else "bgr8"
             frame = CameraFrame(STAMP_EPOCH_NS + t_ns + offset_ns + jit, img, enc, topic)
             self._push_record(frame.stamp_ns, "camera", topic, frame, FRAME_IDS["camera"])
@@ -373,48 +448,76 @@ class _Generator:
 def simulate(scenario: "str | Scenario", out_path, *, seed: int = 0, duration_s: float | None = None,
              lidar: str = "avia", faults: "str | FaultSpec" = "", camera: bool = True,
              compressed_images: bool = False, start_moving: bool = False,
-             rig: SensorRig | None = None, compression: str | None = "zstd") -> dict:
+             rig: SensorRig | None = None, compression: str | None = "auto",
+             writer_thread: bool = True) -> dict:
     """Simulate `scenario` (a name in SCENARIOS or a Scenario) into the MCAP file `out_path`.
 
     duration_s: seconds of recording (default: the scenario's, e.g. 20 s for demo; else the
     whole path). lidar: "avia" | "velodyne32" | "ouster64". faults: spec string (faults.py).
+    compression: MCAP chunk codec "zstd" | "lz4" | None, or "auto": lz4 when raw images are
+    written (sensor noise makes them nearly incompressible: zstd saves ~20 % of the file for
+    ~2x the writing CPU), zstd otherwise. writer_thread: encode, compress and write in a worker
+    thread overlapping the generation (same bytes either way).
     Same arguments -> byte-identical file. Returns a summary dict (counts, duration, path length,
-    peak angular rate, file size, wall time, real-time factor, per-stage timings).
+    peak angular rate, file size, wall time, real-time factor, per-stage wall and CPU timings).
     """
-    wall0 = time.perf_counter()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     ctx = _setup(scenario, seed, duration_s, lidar, faults, camera, compressed_images, start_moving, rig)
+    codec = _codec(compression, ctx)
     timings = _Timings()
     out_path = Path(out_path)
-    min_shift_ns = min(0, int(round(ctx.faults.time_offset_s * 1e9))) - int(
-        math.ceil(JITTER_CLIP_SIGMAS * ctx.faults.jitter_s * 1e9)) - 1
-    with Ros2McapWriter(out_path, compression=compression,
+    with Ros2McapWriter(out_path, compression=codec,
                         image_format="jpeg" if compressed_images else None) as writer:
         writer.add_json_metadata("calibration", _calibration(ctx))
         writer.add_json_metadata("faults", ctx.faults.to_dict())
-        out = _Output(writer, timings)
-        gen = _Generator(ctx, out, timings)
-        for c0 in range(0, ctx.duration_ns, CHUNK_NS):
-            c1 = min(c0 + CHUNK_NS, ctx.duration_ns)
-            gen.chunk(c0, c1)
-            out.flush(STAMP_EPOCH_NS + c1 + min_shift_ns)
-        out.flush(None)
+        out = _Output(writer, timings, threaded=writer_thread)
+        try:
+            gen = _generate(ctx, out, timings)
+        finally:
+            out.stop()
         stats = {"path_length_m": round(gen.path_m, 6), "peak_rate_deg_s": round(math.degrees(gen.peak_rate), 6)}
         writer.add_json_metadata("simulation", _simulation_info(ctx, gen.imu, out.counts, stats))
-    wall = time.perf_counter() - wall0
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    summary = _summary(ctx, gen, out, timings, out_path, wall, cpu, writer.compression)
+    log.info("simulated %s: %.1f s in %.1f s wall (%.2fx real time, %.2f s CPU), %d messages, %.1f MB",
+             ctx.scenario.name, summary["duration_s"], wall, summary["realtime_factor"], cpu, summary["messages"],
+             summary["file_mb"])
+    return summary
+
+
+def _codec(compression, ctx: _Ctx) -> str | None:
+    if compression != "auto":
+        return compression
+    return "lz4" if ctx.camera and not ctx.compressed else "zstd"
+
+
+def _generate(ctx: _Ctx, out: _Output, timings: _Timings) -> _Generator:
+    """Generate the recording chunk by chunk, flushing what can no longer be overtaken."""
+    min_shift_ns = min(0, int(round(ctx.faults.time_offset_s * 1e9))) - int(
+        math.ceil(JITTER_CLIP_SIGMAS * ctx.faults.jitter_s * 1e9)) - 1
+    gen = _Generator(ctx, out, timings)
+    for c0 in range(0, ctx.duration_ns, CHUNK_NS):
+        c1 = min(c0 + CHUNK_NS, ctx.duration_ns)
+        gen.chunk(c0, c1)
+        out.flush(STAMP_EPOCH_NS + c1 + min_shift_ns)
+    out.close()
+    return gen
+
+
+def _summary(ctx: _Ctx, gen: _Generator, out: _Output, timings: _Timings, out_path: Path, wall: float,
+             cpu: float, codec) -> dict:
     dur = ctx.duration_ns / 1e9
     counts = dict(sorted(out.counts.items()))
-    summary = {"path": str(out_path), "scenario": ctx.scenario.name, "seed": ctx.seed, "lidar": ctx.rig.lidar_model,
-               "duration_s": dur, "path_length_m": gen.path_m, "peak_rate_deg_s": math.degrees(gen.peak_rate),
-               "messages": int(sum(counts.values())),
-               "imu_messages": counts.get(TOPICS["imu"], 0), "lidar_messages": counts.get(TOPICS["lidar"], 0),
-               "camera_messages": counts.get(TOPICS["camera"], 0) + counts.get(COMPRESSED_CAMERA_TOPIC, 0),
-               "ground_truth_messages": counts.get(TOPICS["ground_truth"], 0),
-               "file_mb": out_path.stat().st_size / 1e6, "wall_s": wall, "realtime_factor": dur / wall if wall > 0 else 0.0,
-               "faults": ctx.faults.to_spec(), "counts": counts, "timings": timings.table(),
-               "calibration": _calibration(ctx)}
-    log.info("simulated %s: %.1f s in %.1f s wall (%.2fx real time), %d messages, %.1f MB",
-             ctx.scenario.name, dur, wall, summary["realtime_factor"], summary["messages"], summary["file_mb"])
-    return summary
+    return {"path": str(out_path), "scenario": ctx.scenario.name, "seed": ctx.seed, "lidar": ctx.rig.lidar_model,
+            "duration_s": dur, "path_length_m": gen.path_m, "peak_rate_deg_s": math.degrees(gen.peak_rate),
+            "messages": int(sum(counts.values())),
+            "imu_messages": counts.get(TOPICS["imu"], 0), "lidar_messages": counts.get(TOPICS["lidar"], 0),
+            "camera_messages": counts.get(TOPICS["camera"], 0) + counts.get(COMPRESSED_CAMERA_TOPIC, 0),
+            "ground_truth_messages": counts.get(TOPICS["ground_truth"], 0),
+            "file_mb": out_path.stat().st_size / 1e6, "compression": codec or "none",
+            "wall_s": wall, "cpu_s": cpu, "realtime_factor": dur / wall if wall > 0 else 0.0,
+            "faults": ctx.faults.to_spec(), "counts": counts, "timings": timings.table(),
+            "calibration": _calibration(ctx)}
 
 
 __all__ = ["simulate", "TOPICS", "BIAS_TOPIC", "COMPRESSED_CAMERA_TOPIC", "STAMP_EPOCH_NS", "FRAME_IDS"]
