@@ -7,8 +7,9 @@ with a spinning velodyne32) it runs, in one invocation and on the same machine:
 - KISS-ICP (pip package `kiss-icp`, benchmark-only, not a project dependency) as a user would run
   it: the recording's /lidar topic is copied message by message (the CDR bytes unchanged) into a
   ROS2 sqlite3 bag with rosbags.rosbag2.Writer, then KISS-ICP's own `RosbagDataset` loader and
-  `OdometryPipeline` run with its default configuration (`kiss_icp_pipeline --dataloader rosbag`
-  does the same: max_range 100 m, voxel 1 m = max_range/100, deskew on, adaptive threshold).
+  `OdometryPipeline` run with its default configuration (what `kiss_icp_pipeline` does on a bag:
+  max_range 100 m, voxel 1 m = max_range/100, deskew on, adaptive threshold), and optionally with
+  YAML configurations in its own format (--kiss-configs default benchmarks/kiss_icp_indoor.yaml).
   KISS-ICP 1.3.0's MCAP loader cannot read these clouds ("Unknown datatype code 7" with
   mcap-ros2-support), hence the bag.
 
@@ -20,11 +21,12 @@ Evaluation (r2live_ti.eval.evaluate, SE(3) alignment, ground truth from the reco
   so the evaluation tries offsets 0 / 0.05 / 0.1 s and keeps the best one (in the peer's favour),
   printed in the table.
 - RPE: translational drift in % over 10 m and 100 m segments (KITTI style); 100 m needs a path of
-  more than 100 m (default building runs are 90 s ~ 110 m; --full runs the whole >= 300 m walk).
+  more than 100 m (the default building Avia run is 150 s ~ 147 m; --full runs the whole >= 300 m walk).
 - time per scan: ours = the estimator's `total` stage per frame; KISS-ICP = its pipeline's own
   per-scan timer (register_frame). Both exclude decoding; the "wall" column includes it.
 
-    python3 benchmarks/bench_peer.py [--cases building:avia:90 tunnel:avia:40 ...] [--full]
+    python3 benchmarks/bench_peer.py [--cases building:avia:150 tunnel:avia:40 ...] [--full]
+                                     [--kiss-configs default benchmarks/kiss_icp_indoor.yaml]
                                      [--livo] [--write docs/benchmarks.md]
 """
 from __future__ import annotations
@@ -42,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (cached_recording, fmt, machine, machine_line, markdown_table, peak_rss_mb,  # noqa: E402
                     recording_calibration, run_child, stats_ms, write_child, write_doc_section)
 
-DEFAULT_CASES = ["building:avia:90", "tunnel:avia:40", "aggressive:avia:30", "building:velodyne32:90"]
+DEFAULT_CASES = ["building:avia:150", "tunnel:avia:40", "aggressive:avia:30", "building:velodyne32:90"]
 FULL_CASES = ["building:avia:full", "tunnel:avia:full", "aggressive:avia:full", "building:velodyne32:full"]
 KISS_OFFSETS_S = (0.0, 0.05, 0.1)
 RPE_LENGTHS_M = (10.0, 100.0)
@@ -87,12 +89,14 @@ def child_kiss(args) -> dict:
     from kiss_icp.pipeline import OdometryPipeline  # noqa: PLC0415
 
     t0 = time.perf_counter()
+    args.kiss_config = getattr(args, "kiss_config", None)
     with tempfile.TemporaryDirectory() as tmp:
         cwd = os.getcwd()
         os.chdir(tmp)  # its results/ folder goes here
         try:
             ds = RosbagDataset(Path(args.bag), topic="/lidar")
-            pipe = OdometryPipeline(ds, config=None, visualize=False)
+            cfg_path = Path(args.kiss_config).resolve() if args.kiss_config else None
+            pipe = OdometryPipeline(ds, config=cfg_path, visualize=False)
             pipe.run()
         finally:
             os.chdir(cwd)
@@ -146,24 +150,26 @@ def gt_in_lidar_frame(gt, T_IL):
     return Trajectory.from_matrices(gt.stamps_s, T, stamps_ns=gt.stamps_ns)
 
 
-def evaluate_case(path: Path, ours: dict, kiss: dict | None) -> dict:
-    from r2live_ti.eval.trajectory import Trajectory, read_trajectory, read_tum  # noqa: PLC0415
+def evaluate_ours(path: Path, ours: dict) -> dict:
+    from r2live_ti.eval.trajectory import read_trajectory, read_tum  # noqa: PLC0415
 
-    gt = read_trajectory(path)
     with tempfile.NamedTemporaryFile("w", suffix=".tum", delete=False) as f:
         f.write(ours["tum"])
     try:
-        out = {"ours": _eval(read_tum(f.name), gt)}
+        return _eval(read_tum(f.name), read_trajectory(path))
     finally:
         os.unlink(f.name)
-    if kiss is not None:
-        T_IL = recording_calibration(path)["T_IL"]
-        kt = Trajectory.from_matrices(np.asarray(kiss["stamps_s"]), np.asarray(kiss["poses"]))
-        gl = gt_in_lidar_frame(gt, T_IL)
-        tries = [_eval(kt, gl, off) for off in KISS_OFFSETS_S]
-        out["kiss"] = min(tries, key=lambda r: r["ate_rmse_m"] if r["ate_rmse_m"] is not None else np.inf)
-        out["kiss_tries"] = {t["offset_s"]: t["ate_rmse_m"] for t in tries}
-    return out
+
+
+def evaluate_kiss(path: Path, kiss: dict) -> tuple[dict, dict]:
+    """Best of the stamp offsets (and the ATE of each) against the ground truth moved to L."""
+    from r2live_ti.eval.trajectory import Trajectory, read_trajectory  # noqa: PLC0415
+
+    gl = gt_in_lidar_frame(read_trajectory(path), recording_calibration(path)["T_IL"])
+    kt = Trajectory.from_matrices(np.asarray(kiss["stamps_s"]), np.asarray(kiss["poses"]))
+    tries = [_eval(kt, gl, off) for off in KISS_OFFSETS_S]
+    best = min(tries, key=lambda r: r["ate_rmse_m"] if r["ate_rmse_m"] is not None else np.inf)
+    return best, {t["offset_s"]: t["ate_rmse_m"] for t in tries}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -177,25 +183,31 @@ def _parse_case(s: str) -> tuple[str, str, float | None]:
     return scen, lidar, dur
 
 
+def _kiss_label(cfg: str) -> str:
+    return "KISS-ICP" if cfg == "default" else f"KISS-ICP ({Path(cfg).name})"
+
+
 def run_case(spec: str, args) -> list[dict]:
     scen, lidar, dur = _parse_case(spec)
     path, summary = cached_recording(scen, seed=args.seed, duration_s=dur, lidar=lidar, camera=False)
     bag = mcap_to_ros2_bag(path)
     here = Path(__file__)
+    name = f"{scen} {lidar} {summary['duration_s']:.0f} s ({summary['path_length_m']:.0f} m)"
     print(f"[bench] {spec}: r2live_ti LIO", file=sys.stderr, flush=True)
     ours = run_child(here, ["--mode", "ours", "--recording", str(path)])
-    print(f"[bench] {spec}: KISS-ICP", file=sys.stderr, flush=True)
-    kiss = run_child(here, ["--mode", "kiss", "--bag", str(bag)])
-    ev = evaluate_case(path, ours, kiss)
-    name = f"{scen} {lidar} {summary['duration_s']:.0f} s ({summary['path_length_m']:.0f} m)"
-    rows = [_row(name, "r2live_ti LIO", ev["ours"], ours), _row(name, "KISS-ICP", ev["kiss"], kiss)]
-    rows[-1]["kiss_tries"], rows[-1]["config"] = ev["kiss_tries"], kiss["config"]
+    rows = [_row(name, "r2live_ti LIO", evaluate_ours(path, ours), ours)]
     if args.livo:
         cpath, _ = cached_recording(scen, seed=args.seed, duration_s=dur, lidar=lidar, camera=True)
         livo = run_child(here, ["--mode", "ours", "--recording", str(cpath), "--use-camera"])
-        row = _row(name, "r2live_ti LIVO", evaluate_case(cpath, livo, None)["ours"], livo)
-        row["na"] = livo["camera_frames_processed"] == 0
-        rows.insert(1, row)
+        rows.append(_row(name, "r2live_ti LIVO", evaluate_ours(cpath, livo), livo))
+        rows[-1]["na"] = livo["camera_frames_processed"] == 0
+    for cfg in args.kiss_configs:
+        print(f"[bench] {spec}: {_kiss_label(cfg)}", file=sys.stderr, flush=True)
+        extra = [] if cfg == "default" else ["--kiss-config", str(Path(cfg).resolve())]
+        kiss = run_child(here, ["--mode", "kiss", "--bag", str(bag)] + extra)
+        best, tries = evaluate_kiss(path, kiss)
+        rows.append(_row(name, _kiss_label(cfg), best, kiss))
+        rows[-1].update(kiss_tries=tries, config=kiss["config"])
     return rows
 
 
@@ -210,20 +222,26 @@ def report(rows: list[dict], args, m: dict) -> str:
         if r.get("na"):
             table.append([r["case"], r["method"], NA_CAMERA] + [""] * 7)
             continue
-        off = f" (+{r['offset_s']:.2f} s)" if r["method"] == "KISS-ICP" else ""
+        off = f" (+{r['offset_s']:.2f} s)" if r["method"].startswith("KISS-ICP") else ""
         table.append([r["case"], r["method"], fmt(r["ate_rmse_m"], 3) + off, fmt(r["ate_rot_rmse_deg"], 2),
                       fmt(r["rpe_pct"][10.0], 2), fmt(r["rpe_pct"][100.0], 2), fmt(r["scan"]["median"], 1),
                       fmt(r["scan"]["p95"], 1), fmt(r["wall_s"], 1), fmt(r["peak_rss_mb"], 0)])
-    kiss = next((r for r in rows if r["method"] == "KISS-ICP"), None)
     cmd = "python3 benchmarks/bench_peer.py " + ("--full " if args.full else "") + \
-        ("" if args.cases is None else "--cases " + " ".join(args.cases) + " ") + "--write docs/benchmarks.md"
+        ("" if args.cases is None else "--cases " + " ".join(args.cases) + " ") + \
+        ("" if args.kiss_configs == ["default"] else "--kiss-configs " + " ".join(args.kiss_configs) + " ") + \
+        "--write docs/benchmarks.md"
     lines = [f"Machine: {machine_line(m)}.", "", f"Regenerate: `{cmd}`", "",
              markdown_table(["recording", "method", "ATE RMSE m", "ATE rot deg", "RPE 10 m %", "RPE 100 m %",
-                             "ms/scan median", "ms/scan p95", "wall s", "peak RSS MB"], table)]
-    if kiss is not None:
-        lines += ["", f"KISS-ICP configuration (its defaults): {kiss['config']}; ATE by stamp offset tried: "
-                  + "; ".join(f"{r['case']}: " + ", ".join(f"+{k:g} s {fmt(v, 3)}" for k, v in r['kiss_tries'].items())
-                              for r in rows if r["method"] == "KISS-ICP")]
+                             "ms/scan median", "ms/scan p95", "wall s", "peak RSS MB"], table), ""]
+    for cfg in args.kiss_configs:
+        label = _kiss_label(cfg)
+        kr = [r for r in rows if r["method"] == label]
+        if not kr:
+            continue
+        tries = "; ".join(f"{r['case']}: " + ", ".join(f"+{k:g} s {fmt(v, 3)}" for k, v in r["kiss_tries"].items())
+                          for r in kr)
+        src = "its defaults" if cfg == "default" else f"from {cfg}"
+        lines += [f"- {label}: configuration {src}: {kr[0]['config']}; ATE by stamp offset tried: {tries}."]
     return "\n".join(lines)
 
 
@@ -233,7 +251,11 @@ def main(argv=None) -> int:
     ap.add_argument("--full", action="store_true", help="whole scenario paths (building >= 300 m)")
     ap.add_argument("--livo", action="store_true", help="also run LIVO on camera recordings of the same cases")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--kiss-configs", nargs="+", default=["default"],
+                    help="KISS-ICP configurations to run: 'default' (its defaults) and/or YAML files in its format, "
+                         "e.g. benchmarks/kiss_icp_indoor.yaml")
     ap.add_argument("--write", type=Path, help="write the table into this markdown file's 'peer' section")
+    ap.add_argument("--kiss-config", help=argparse.SUPPRESS)
     ap.add_argument("--child-out", help=argparse.SUPPRESS)
     ap.add_argument("--mode", choices=["ours", "kiss"], help=argparse.SUPPRESS)
     ap.add_argument("--recording", help=argparse.SUPPRESS)

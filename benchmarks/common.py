@@ -156,14 +156,15 @@ def machine() -> dict:
         pass
     return {"cpu": _cpu_model(), "cores": os.cpu_count(), "load_avg": os.getloadavg(), "mem_gb": mem_gb,
             "python": platform.python_version(), "taichi": _version(taichi.__version__), "numpy": np.__version__,
-            "platform": platform.platform(), "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+            "platform": platform.platform(), "sim_key": _sim_hash(), "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
 
 
 def machine_line(m: dict | None = None) -> str:
     m = m or machine()
     la = ", ".join(f"{x:.2f}" for x in m["load_avg"])
     return (f"{m['cpu']}, {m['cores']} cores, {m['mem_gb']:.0f} GB RAM, load average {la} (1/5/15 min) "
-            f"at start; Python {m['python']}, Taichi {m['taichi']} (arch cpu), NumPy {m['numpy']}; {m['date_utc']}")
+            f"at start; Python {m['python']}, Taichi {m['taichi']} (arch cpu), NumPy {m['numpy']}; {m['date_utc']}; "
+            f"recordings from simulator {m.get('sim_key', '?')}")
 
 
 def peak_rss_mb() -> float:

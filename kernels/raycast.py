@@ -457,7 +457,9 @@ def _tile_bound(qs: ti.template(), j: ti.i32, a: vec3d, cos_t: ti.f64, sin_t: ti
         if cmax <= 1e-12:
             key = -1.0
         else:
-            key = ti.max(key, h / cmax * (1.0 - 1e-9) - 1e-6)
+            # margins: relative 2^-30 and 1e-6 m (kernel literals are f32: 2^-30 is exact there)
+            bound = h / cmax
+            key = ti.max(key, bound - bound * 9.313225746154785e-10 - 1e-6)
     return key
 
 

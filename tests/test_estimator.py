@@ -205,3 +205,19 @@ def test_out_of_order_imu_is_skipped_and_counted():
     # a 0.5 s IMU gap is bridged and flagged
     est.feed_imu(imu[500])
     assert est.prop.counters.gaps == 1
+
+
+def test_calibration_overrides_imu_noise_and_extrinsic_checks():
+    from r2live_ti.errors import CalibrationError
+
+    cfg = small_cfg()
+    vmap = VoxelMap(cfg.map, cfg.lidar, backend="numpy")
+    est = Estimator(cfg, {"imu": {"gyro_noise_density": 3e-4, "accel_noise_density": 2e-3}}, vmap)
+    assert est.imu_cfg.gyro_noise_density == 3e-4 and est.imu_cfg.accel_noise_density == 2e-3
+    assert est.imu_cfg.gyro_random_walk == cfg.imu.gyro_random_walk  # absent keys keep the config
+    with pytest.raises(CalibrationError, match="imu.gyro_noise_density"):
+        Estimator(cfg, {"imu": {"gyro_noise_density": -1.0}}, vmap)
+    bad = np.eye(4)
+    bad[0, 0] = 2.0
+    with pytest.raises(CalibrationError, match="T_IL"):
+        Estimator(cfg, {"T_IL": bad.tolist()}, vmap)

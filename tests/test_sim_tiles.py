@@ -145,6 +145,30 @@ def test_tiled_render_matches_the_numpy_reference_on_a_full_view(ti_cpu):
         assert got.std() > 10
 
 
+@pytest.mark.parametrize("world_name", ["demo", "building"])
+def test_cull_kernels_match_the_numpy_reference(ti_cpu, world_name):
+    w, poses = _poses(world_name, 4, seed=1)
+    rc = RayCaster(w)
+    table = rc.ray_table("small", SMALL_CAM.pixel_rays(), image_size=(SMALL_CAM.width, SMALL_CAM.height))
+    tl = tiles.build_tiling(SMALL_CAM.pixel_rays().astype(np.float32), (SMALL_CAM.width, SMALL_CAM.height))
+    for R_GC, p_GC in poses:
+        rc.render(table, R_GC, p_GC, Shading(), seed=0)
+        qs = rc._qs.to_numpy()
+        assert np.array_equal(qs, tiles.frame_quads(rc._quads, p_GC))
+        pose = np.concatenate([R_GC.reshape(9), p_GC])
+        ref_lists, ref_counts = tiles.cull_reference(qs, tl, pose, SMALL_CAM.max_range_m, rcm.TILE_LIST_CAP,
+                                                     table.super_lists.shape[1])
+        counts, lists, keys = table.counts.to_numpy(), table.lists.to_numpy(), table.keys.to_numpy()
+        assert np.array_equal(counts, ref_counts)
+        assert ref_counts.sum() > 0
+        for t, ref in enumerate(ref_lists):
+            if ref is not None:
+                n = counts[t]
+                # order may differ only where two keys are equal to rounding
+                assert np.array_equal(np.sort(lists[t, :n]), np.sort(ref[0]))
+                np.testing.assert_allclose(keys[t, :n], ref[1], rtol=1e-12, atol=1e-12)
+
+
 def _blinds_world(n=40):
     """n small parallel panels one behind the other, all in front of a camera at the origin
     looking along +x: every one is a candidate for the central tiles."""

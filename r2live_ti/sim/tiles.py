@@ -145,5 +145,70 @@ def frame_quads(table: QuadTable, origin) -> np.ndarray:
     return np.ascontiguousarray(qs[np.argsort(lb, kind="stable")])
 
 
-__all__ = ["Tiling", "QuadTable", "build_tiling", "tile_order", "quad_table", "frame_quads",
+# --------------------------------------------------------------------------------------------
+# NumPy reference of the culling kernels (kernels/raycast.cull_super and cull_tiles)
+# --------------------------------------------------------------------------------------------
+
+def _sphere_meets_cone(qs: np.ndarray, o, a, cos_t, sin_t, inv_sin) -> np.ndarray:
+    dd = qs[:, 16:19] - o
+    r = qs[:, 19]
+    dist = np.linalg.norm(dd, axis=1)
+    dm = dd + (r * inv_sin)[:, None] * a
+    inside = (dm @ a) >= np.linalg.norm(dm, axis=1) * cos_t
+    behind = -(dd @ a) >= dist * sin_t
+    return (dist <= r) | (inside & ~behind)
+
+
+def _f32(x: float) -> float:
+    """A float literal as the Taichi kernel sees it (literals are f32 there)."""
+    return float(np.float32(x))
+
+
+def _tile_bound(qs: np.ndarray, a, cos_t, sin_t) -> np.ndarray:
+    s_pl = qs[:, 11]
+    nrm = np.where((s_pl < 0)[:, None], -qs[:, 0:3], qs[:, 0:3])
+    h = np.abs(s_pl)
+    cphi = np.clip(nrm @ a, -1.0, 1.0)
+    sphi = np.sqrt(np.maximum(1.0 - cphi * cphi, 0.0))
+    cmax = np.where(cphi < cos_t, cphi * cos_t + sphi * sin_t, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        b = h / cmax
+        bound = np.maximum(qs[:, 14], b - b * 2.0 ** -30 - _f32(1e-6))
+    key = np.where(cmax <= _f32(1e-12), -1.0, bound)
+    return np.where(h > _f32(1e-6), key, qs[:, 14])
+
+
+def cull_reference(qs: np.ndarray, tiling: Tiling, pose: np.ndarray, max_range_m: float, tile_cap: int,
+                   super_cap: int) -> tuple[list, np.ndarray]:
+    """Per-tile candidate lists as the kernels build them: ([(rows (n,), keys (n,)) or None when the
+    tile uses the grid walk], counts (T,)). Rows index the frame's quad table `qs`."""
+    R, o = np.asarray(pose[:9], np.float64).reshape(3, 3), np.asarray(pose[9:12], np.float64)
+    in_range = np.flatnonzero(qs[:, 14] < max_range_m)
+    supers = []
+    for cone in tiling.super_cones:
+        a = R @ cone[:3]
+        keep = np.ones(in_range.size, bool) if cone[6] > 0 else _sphere_meets_cone(qs[in_range], o, a, *cone[3:6])
+        supers.append(in_range[keep])
+    lists, counts = [], np.zeros(tiling.num_tiles, np.int64)
+    for t, cone in enumerate(tiling.cones):
+        cand = supers[t >> SUPER_SHIFT]
+        if cone[6] > 0 or cand.size > super_cap:
+            lists.append(None)
+            counts[t] = tile_cap + 1
+            continue
+        if cone[6] < 0 or cand.size == 0:
+            lists.append((np.zeros(0, np.int64), np.zeros(0)))
+            continue
+        a = R @ cone[:3]
+        cand = cand[_sphere_meets_cone(qs[cand], o, a, *cone[3:6])]
+        key = _tile_bound(qs[cand], a, cone[3], cone[4])
+        ok = (key >= 0.0) & (key < max_range_m)
+        cand, key = cand[ok], key[ok]
+        counts[t] = cand.size
+        order = np.argsort(key, kind="stable")
+        lists.append((cand[order], key[order]) if cand.size <= tile_cap else None)
+    return lists, counts
+
+
+__all__ = ["Tiling", "QuadTable", "build_tiling", "tile_order", "quad_table", "frame_quads", "cull_reference",
            "TILE_RAYS", "SUPER_TILES"]

@@ -1,4 +1,5 @@
 """Measurement models of the ESIKF (each returns esikf.NormalEquations at the current iterate)."""
+from .camera_reproj import CameraReprojModel
 from .lidar_plane import LidarPlaneModel
 
-__all__ = ["LidarPlaneModel"]
+__all__ = ["LidarPlaneModel", "CameraReprojModel"]

@@ -1,0 +1,201 @@
+"""Camera reprojection measurement model (R2LIVE Section IV-H/IV-I, eqs. 16-22, Appendix D).
+
+For a landmark P_G (world, m) observed at the distorted pixel z (px):
+
+    p_I = R_GI^T (P_G - p_GI),   p_C = R_IC^T (p_I - p_IC)                 # camera-frame point
+    e   = pi(p_C) - z                                                      # eq. (16), px
+
+With right perturbations R_GI Exp(dr_GI), p_GI + dp_GI, R_IC Exp(dr_IC), p_IC + dp_IC
+(our derivation; the paper's transcribed Appendix D has typos, the tests check it numerically):
+
+    d p_C / d dr_GI = R_IC^T [p_I]x        d p_C / d dp_GI = -R_IC^T R_GI^T
+    d p_C / d dr_IC = [p_C]x               d p_C / d dp_IC = -R_IC^T
+    d p_C / d P_G   = R_IC^T R_GI^T
+
+    H_s^c = J_pi [ R_IC^T [p_I]x, -R_IC^T R_GI^T, [p_C]x, -R_IC^T ]   (2x12)  # eq. (17)
+    F_Ps  = J_pi R_IC^T R_GI^T                                          (2x3)   # eq. (18)
+
+with J_pi = d pi / d p_C (2x3, lens included, CameraModel.project_jacobian). The landmark error
+enters the noise (eq. 20): Sigma = sigma_px^2 I + F_Ps Sigma_Ps F_Ps^T (2x2 per feature).
+
+Robustness: features behind the camera (z_C below min_depth_m) or projecting outside the image are
+dropped at every iterate. Outliers are rejected by a chi-square gate (95 %, 2 dof = 5.991) on
+e^T S^-1 e, decided once at the first linearisation (the prior) and then frozen, where
+S = Sigma + H P H^T when the prior covariance is given (innovation gate), else Sigma. The
+survivors get a Huber weight on the Mahalanobis norm r = sqrt(e^T Sigma^-1 e) (w = 1 for r <= k,
+else k / r), recomputed at every iterate (IRLS).
+
+Reduction (NumPy, vectorised): A = sum w H^T Sigma^-1 H, b = sum w H^T Sigma^-1 e,
+sq_sum = sum w e^T Sigma^-1 e, on columns [r_GI, p_GI(, r_IC, p_IC)] of state.LAYOUT.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from ...errors import EstimatorError
+from ..esikf import NormalEquations
+from ..state import NavState, indices
+from ..vision.camera_model import CameraModel
+from ..vision.landmarks import VisibleLandmarks
+
+log = logging.getLogger(__name__)
+
+POSE_COLS = indices(("r_GI", "p_GI"))
+FULL_COLS = indices(("r_GI", "p_GI", "r_IC", "p_IC"))
+CHI2_95_2DOF = 5.991464547107979
+
+
+def _skew_batch(v: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) cross-product matrices [v]x."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def _inv2(S: np.ndarray) -> np.ndarray:
+    """Closed-form inverse of (N, 2, 2) symmetric matrices."""
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+    det = a * c - b * b
+    out = np.empty_like(S)
+    out[:, 0, 0], out[:, 1, 1] = c / det, a / det
+    out[:, 0, 1] = out[:, 1, 0] = -b / det
+    return out
+
+
+def reprojection_jacobians(camera: CameraModel, P_G: np.ndarray, R_GI: np.ndarray, p_GI: np.ndarray,
+                           R_IC: np.ndarray, p_IC: np.ndarray):
+    """Predicted pixels and Jacobians for landmarks P_G (N, 3) at one state.
+
+    Returns (px (N, 2), p_C (N, 3), H (N, 2, 12) on [dr_GI, dp_GI, dr_IC, dp_IC], F (N, 2, 3) =
+    d e / d P_G), px/rad and px/m. Rows with p_C behind the camera are NaN (CameraModel).
+    """
+    P_G = np.asarray(P_G, np.float64).reshape(-1, 3)
+    p_I = (P_G - p_GI) @ R_GI                      # R_GI^T (P_G - p_GI), row-wise
+    p_C = (p_I - p_IC) @ R_IC                      # R_IC^T (p_I - p_IC)
+    px, J = camera.project_jacobian(p_C)           # J: d pi / d p_C (N, 2, 3)
+    R_CI = R_IC.T
+    R_CG = R_CI @ R_GI.T
+    H = np.empty((P_G.shape[0], 2, 12))
+    H[:, :, 0:3] = J @ (R_CI @ _skew_batch(p_I))   # eq. (17), dr_GI
+    H[:, :, 3:6] = -(J @ R_CG)                     # dp_GI
+    H[:, :, 6:9] = J @ _skew_batch(p_C)            # dr_IC
+    H[:, :, 9:12] = -(J @ R_CI)                    # dp_IC
+    F = J @ R_CG                                   # eq. (18), d e / d P_G
+    return px, p_C, H, F
+
+
+class CameraReprojModel:
+    """Reprojection model of one image's visible landmarks; plug into esikf.iterated_update.
+
+    camera: CameraModel; visible: VisibleLandmarks (px observed, P_G, cov_G in m^2);
+    pixel_noise_px: sigma of a pixel measurement (px); huber_px: Huber threshold on the
+    Mahalanobis norm (in sigmas; None/0 = plain least squares); chi2_gate: gate on e^T S^-1 e
+    (None/0 = off); estimate_extrinsic: include the [r_IC, p_IC] columns; prior_cov: the 21x21
+    prior P (FilterState.P) for the innovation gate; min_features: fewer usable features -> None.
+    """
+
+    name = "camera"
+
+    def __init__(self, camera: CameraModel, visible: VisibleLandmarks, pixel_noise_px: float = 1.0,
+                 huber_px: float | None = 1.5, chi2_gate: float | None = CHI2_95_2DOF,
+                 estimate_extrinsic: bool = True, *, prior_cov: np.ndarray | None = None,
+                 min_features: int = 5, min_depth_m: float = 0.05, border_px: float = 0.0):
+        if not np.isfinite(pixel_noise_px) or pixel_noise_px <= 0.0:
+            raise EstimatorError(f"camera pixel noise must be positive, got {pixel_noise_px} px "
+                                 "(set camera.pixel_noise_px > 0)")
+        self.camera = camera
+        self.visible = visible
+        self.z = np.asarray(visible.px, np.float64).reshape(-1, 2)
+        self.P_G = np.asarray(visible.P_G, np.float64).reshape(-1, 3)
+        cov = np.asarray(visible.cov_G, np.float64).reshape(-1, 3, 3)
+        self.cov_G = np.where(np.isfinite(cov), cov, 0.0)
+        self.sigma2 = float(pixel_noise_px) ** 2
+        self.huber = float(huber_px) if huber_px else None
+        self.chi2_gate = float(chi2_gate) if chi2_gate else None
+        self.estimate_extrinsic = bool(estimate_extrinsic)
+        self.cols = FULL_COLS if self.estimate_extrinsic else POSE_COLS
+        self.prior_cov = None if prior_cov is None else np.asarray(prior_cov, np.float64)
+        self.min_features = int(min_features)
+        self.min_depth_m = float(min_depth_m)
+        self.border_px = float(border_px)
+        self.gate_mask: np.ndarray | None = None      # frozen at the first call
+        self.calls = 0
+        self.n_used = 0
+        self.n_gated = 0
+        self.n_invalid = 0
+        self.last_mask: np.ndarray | None = None
+        self.last_weights: np.ndarray | None = None
+        self.too_few = False
+
+    def __len__(self) -> int:
+        return int(self.z.shape[0])
+
+    # 1. per-feature terms -----------------------------------------------------------------------
+    def linearize(self, state: NavState):
+        """(e (N, 2) px, H (N, 2, m), Sigma (N, 2, 2) px^2, valid (N,)) at `state` (eq. 16-20)."""
+        px, p_C, H, F = reprojection_jacobians(self.camera, self.P_G, state.R_GI, state.p_GI,
+                                               state.R_IC, state.p_IC)
+        e = px - self.z                                                    # eq. (16)
+        Sigma = self.sigma2 * np.eye(2) + F @ self.cov_G @ np.transpose(F, (0, 2, 1))   # eq. (20)
+        valid = ((p_C[:, 2] > self.min_depth_m) & self.camera.in_image(px, self.border_px)
+                 & np.isfinite(e).all(axis=1) & np.isfinite(H).all(axis=(1, 2)))
+        if not self.estimate_extrinsic:
+            H = H[:, :, :6]
+        return e, H, Sigma, valid
+
+    def _gate(self, e, H, Sigma, valid) -> np.ndarray:
+        """Chi-square gate at the prior (innovation covariance when the prior P is known)."""
+        if self.chi2_gate is None:
+            return np.ones(e.shape[0], bool)
+        S = Sigma.copy()
+        if self.prior_cov is not None:
+            Pc = self.prior_cov[np.ix_(self.cols, self.cols)]
+            Hv = np.where(valid[:, None, None], H, 0.0)
+            S = S + Hv @ Pc @ np.transpose(Hv, (0, 2, 1))
+        ev = np.where(valid[:, None], e, 0.0)
+        d2 = np.einsum("ni,nij,nj->n", ev, _inv2(S), ev)
+        return d2 <= self.chi2_gate
+
+    # 2. the MeasurementModel protocol -----------------------------------------------------------
+    def normal_equations(self, state: NavState) -> NormalEquations | None:
+        """A = sum w H^T Sigma^-1 H, b = sum w H^T Sigma^-1 e on `cols`; None when too few features."""
+        self.calls += 1
+        if self.z.shape[0] == 0:
+            self.too_few = True
+            return None
+        e, H, Sigma, valid = self.linearize(state)
+        if self.gate_mask is None:                                         # first call = prior
+            self.gate_mask = self._gate(e, H, Sigma, valid)
+            self.n_gated = int(np.count_nonzero(valid & ~self.gate_mask))
+        mask = valid & self.gate_mask
+        self.n_invalid = int(np.count_nonzero(~valid))
+        self.last_mask = mask
+        self.n_used = int(np.count_nonzero(mask))
+        if self.n_used < self.min_features:
+            self.too_few = True
+            return None
+        self.too_few = False
+        e, H, W = e[mask], H[mask], _inv2(Sigma[mask])                     # W = Sigma^-1
+        r2 = np.einsum("ni,nij,nj->n", e, W, e)
+        w = np.ones_like(r2)
+        if self.huber is not None:                                         # Huber on the Mahalanobis norm
+            r = np.sqrt(r2)
+            big = r > self.huber
+            w[big] = self.huber / r[big]
+        self.last_weights = w
+        Ww = W * w[:, None, None]
+        HtW = np.einsum("nki,nkl->nil", H, Ww)                              # H^T (w Sigma^-1), (N, m, 2)
+        A = np.einsum("nil,nlj->ij", HtW, H)
+        b = np.einsum("nil,nl->i", HtW, e)
+        return NormalEquations(A=0.5 * (A + A.T), b=b, cols=self.cols, n=2 * self.n_used,
+                               sq_sum=float(np.dot(w, r2)), name=self.name,
+                               info={"n_features": int(self.z.shape[0]), "n_used": self.n_used,
+                                     "n_gated": self.n_gated, "n_invalid": self.n_invalid,
+                                     "rms_px": float(np.sqrt(np.mean(np.sum(e * e, axis=1))))})
+
+
+__all__ = ["CameraReprojModel", "reprojection_jacobians", "CHI2_95_2DOF", "POSE_COLS", "FULL_COLS"]
