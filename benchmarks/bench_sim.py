@@ -3,17 +3,17 @@
     python3 benchmarks/bench_sim.py                      # demo, 10 s, default sensors (avia + bgr8 camera)
     python3 benchmarks/bench_sim.py --modes all          # default, JPEG images, no camera (one process)
     python3 benchmarks/bench_sim.py --scenario building --duration 30 --lidar velodyne32
-    python3 benchmarks/bench_sim.py --no-camera --compressed --no-writer-thread --compression zstd
+    python3 benchmarks/bench_sim.py --no-camera --compressed --writer-thread --compression zstd
 
 Stages: "imu+truth" (per 0.1 s chunk: trajectory, IMU, ground truth records), "lidar" (per scan:
 poses + ray casting + noise), "camera" (per frame: cull + render), "write" (per chunk: CDR
-encoding, JPEG, compression, file; in the writer thread by default, overlapping the others).
+encoding, JPEG, compression, file; with --writer-thread in a worker thread overlapping the rest).
 The first run warms the Taichi kernel cache; timings are from the second.
 
 CPU columns are process CPU time (all threads: a Taichi kernel counts both worker threads), which
-a loaded shared machine disturbs much less than wall time. With the writer thread the generation
-stages' CPU also includes writer work that overlapped them; use --no-writer-thread for a clean
-per-stage breakdown. "CPU s per sim s" below 1 / cores is what an idle machine needs to run
+a loaded shared machine disturbs much less than wall time. With --writer-thread the generation
+stages' CPU also includes writer work that overlapped them (the "write" row then counts that
+thread's own CPU only). "CPU s per sim s" below 1 / cores is what an idle machine needs to run
 faster than real time (if the work parallelised perfectly); the wall real-time factor is the
 honest figure for this machine at its current load (printed with the load average).
 Also the trajectory alone: per-point LiDAR poses for one 24k-point sweep.
@@ -44,7 +44,7 @@ def _row(name, st):
 def _run(simulate, args, mode_kw: dict) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "bench.mcap")
-        kw = dict(seed=args.seed, lidar=args.lidar, writer_thread=not args.no_writer_thread, **mode_kw)
+        kw = dict(seed=args.seed, lidar=args.lidar, writer_thread=args.writer_thread, **mode_kw)
         if args.compression != "auto":
             kw["compression"] = None if args.compression == "none" else args.compression
         simulate(args.scenario, out, duration_s=min(1.0, args.duration), **kw)  # warm-up (kernel compile)
@@ -97,7 +97,8 @@ def main() -> int:
     ap.add_argument("--no-camera", action="store_true")
     ap.add_argument("--compressed", action="store_true")
     ap.add_argument("--compression", default="auto", choices=["auto", "zstd", "lz4", "none"])
-    ap.add_argument("--no-writer-thread", action="store_true")
+    ap.add_argument("--writer-thread", action="store_true", help="write in a worker thread (simulate's "
+                                                                 "writer_thread=True)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="Taichi CPU threads (0 = all)")
     args = ap.parse_args()

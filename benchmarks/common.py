@@ -38,7 +38,10 @@ CACHE = Path(os.environ.get("R2LIVE_BENCH_CACHE", Path.home() / ".cache" / "r2li
 def _sim_hash() -> str:
     """Cache key of the simulator: the last git commit touching r2live_ti/sim (uncommitted edits in
     flight do not invalidate the cache; delete the cache folder to force a re-simulation), or a hash
-    of r2live_ti/sim/*.py outside a git checkout."""
+    of r2live_ti/sim/*.py outside a git checkout. R2LIVE_BENCH_SIM_KEY pins the key (reuse one set of
+    recordings across benchmarks while the simulator is being committed to)."""
+    if os.environ.get("R2LIVE_BENCH_SIM_KEY"):
+        return os.environ["R2LIVE_BENCH_SIM_KEY"]
     import r2live_ti.sim as sim  # noqa: PLC0415
 
     sim_dir = Path(sim.__file__).parent

@@ -100,3 +100,16 @@ def test_cap_indices():
     assert cap_indices(10, 20).tolist() == list(range(10))
     idx = cap_indices(10_000, 4000)
     assert len(idx) == 4000 and idx[0] == 0 and idx[-1] == 9999 and np.all(np.diff(idx) > 0)
+
+
+def test_voxel_first_indices():
+    from r2live_ti.estimator.deskew import voxel_first_indices
+
+    rng = np.random.default_rng(43)
+    pts = rng.uniform(-2, 2, size=(3000, 3))
+    idx = voxel_first_indices(pts, 0.5)
+    keys = [tuple(k) for k in np.floor(pts / 0.5).astype(np.int64)]
+    first = {}
+    for i, k in enumerate(keys):
+        first.setdefault(k, i)
+    assert idx.tolist() == sorted(first.values())

@@ -221,3 +221,48 @@ def test_calibration_overrides_imu_noise_and_extrinsic_checks():
     bad[0, 0] = 2.0
     with pytest.raises(CalibrationError, match="T_IL"):
         Estimator(cfg, {"T_IL": bad.tolist()}, vmap)
+
+
+def test_camera_handler_seam_processes_images_in_time_order():
+    from r2live_ti.types import CameraFrame
+
+    class Handler:
+        def __init__(self):
+            self.calls = []
+
+        def image_stamp_ns(self, frame):
+            return frame.stamp_ns - 5_000_000  # camera stamps 5 ms late
+
+        def update(self, fs, frame, t_s):
+            self.calls.append((t_s, fs.nav.t_s))
+            return {"track": 0.1}, {"n_tracked": 7}
+
+    recs = records(3.0, seed=5)
+    imgs = [CameraFrame(int(k * 0.05e9) + 5_000_000, np.zeros((4, 4), np.uint8)) for k in range(1, 60)]
+    allrecs = sorted(recs + imgs, key=lambda r: r.stamp_ns)
+    cfg = small_cfg()
+    est = Estimator(cfg, {}, VoxelMap(cfg.map, cfg.lidar, backend="taichi"))
+    h = Handler()
+    est.set_camera_handler(h, max_delay_s=0.02)
+    events = []
+    est.subscribe(events.append)
+    for r in allrecs:
+        {ImuSample: est.feed_imu, LidarScan: est.feed_lidar, CameraFrame: est.feed_image}[type(r)](r)
+    est.finish()
+    assert len(h.calls) > 30
+    for t_img, t_filter in h.calls:   # the filter was propagated to the exposure time
+        assert t_filter == pytest.approx(t_img, abs=1e-9)
+        assert abs(t_img * 20 - round(t_img * 20)) < 1e-6  # stamp - 5 ms = k * 50 ms
+    frames = [e for e in events if isinstance(e, FrameProcessed)]
+    stamps = [f.stamp_s for f in frames]
+    assert stamps == sorted(stamps)
+    cams = [f for f in frames if f.kind == "camera"]
+    assert len(cams) == len(h.calls) and cams[0].health["n_tracked"] == 7
+    assert any(f.kind == "lidar" for f in frames)
+    assert est.counters.images_late == 0
+    # without the lag the images arrive after the IMU passed their exposure time: counted as late
+    est2 = Estimator(cfg, {}, VoxelMap(cfg.map, cfg.lidar, backend="taichi"))
+    est2.set_camera_handler(Handler())
+    for r in allrecs:
+        {ImuSample: est2.feed_imu, LidarScan: est2.feed_lidar, CameraFrame: est2.feed_image}[type(r)](r)
+    assert est2.counters.images_late > 30

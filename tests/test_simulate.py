@@ -167,7 +167,8 @@ def test_writer_thread_gives_the_same_bytes_and_codec_choice(ti_cpu, tmp_path):
     assert sa["cpu_s"] > 0 and sa["realtime_factor"] > 0
 
 
-def test_an_error_while_writing_reaches_the_caller_and_leaves_no_file(ti_cpu, tmp_path, monkeypatch):
+@pytest.mark.parametrize("threaded", [True, False])
+def test_an_error_while_writing_reaches_the_caller_and_leaves_no_file(ti_cpu, tmp_path, monkeypatch, threaded):
     from r2live_ti.io.mcap_writer import Ros2McapWriter
 
     calls = {"n": 0}
@@ -182,7 +183,7 @@ def test_an_error_while_writing_reaches_the_caller_and_leaves_no_file(ti_cpu, tm
     monkeypatch.setattr(Ros2McapWriter, "write", failing)
     p = tmp_path / "broken.mcap"
     with pytest.raises(OSError, match="disk full"):
-        simulate("demo", p, duration_s=1.0, rig=SMALL_RIG, writer_thread=True)
+        simulate("demo", p, duration_s=1.0, rig=SMALL_RIG, writer_thread=threaded)
     assert not p.exists() and not (tmp_path / "broken.mcap.tmp").exists()
 
 

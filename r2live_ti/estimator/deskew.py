@@ -21,8 +21,8 @@ import numpy as np
 
 from .imu import ImuStep
 
-__all__ = ["deskew_points", "rotate_vectors", "voxel_downsample_indices", "cap_indices",
-           "transform_points"]
+__all__ = ["deskew_points", "rotate_vectors", "voxel_downsample_indices", "voxel_first_indices",
+           "cap_indices", "transform_points"]
 
 
 def rotate_vectors(r: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -75,8 +75,7 @@ def voxel_downsample_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
     if voxel_m <= 0.0 or n == 0:
         return np.arange(n)
     pts = np.asarray(points, np.float64)
-    ijk = np.clip(np.floor(pts / voxel_m), -(1 << 20), (1 << 20) - 1).astype(np.int64) + (1 << 20)
-    keys = (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]  # 21 bits per axis
+    keys = _packed_keys(pts, voxel_m)
     # 1. one stable sort groups the points by voxel (ties keep the input order)
     order = np.argsort(keys, kind="stable")
     ks, ps = keys[order], pts[order]
@@ -91,6 +90,22 @@ def voxel_downsample_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
     cand = np.flatnonzero(d2 == np.minimum.reduceat(d2, starts)[grp])
     first = np.r_[True, grp[cand][1:] != grp[cand][:-1]]
     return np.sort(order[cand[first]])
+
+
+def _packed_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    ijk = np.clip(np.floor(np.asarray(points, np.float64) / voxel_m), -(1 << 20), (1 << 20) - 1)
+    ijk = ijk.astype(np.int64) + (1 << 20)
+    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]  # 21 bits per axis
+
+
+def voxel_first_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Indices of the first point (lowest index) of every voxel of edge `voxel_m`, ascending.
+    Cheaper than `voxel_downsample_indices` (one unique, no centroids); voxel_m <= 0 keeps all."""
+    n = points.shape[0]
+    if voxel_m <= 0.0 or n == 0:
+        return np.arange(n)
+    _, first = np.unique(_packed_keys(points, voxel_m), return_index=True)
+    return np.sort(first)
 
 
 def cap_indices(n: int, cap: int) -> np.ndarray:

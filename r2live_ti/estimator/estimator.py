@@ -11,7 +11,9 @@ the scan's END (`LidarScan.end_stamp_ns`) arrives: the state is propagated to th
 input interpolated between the two IMU samples that bound it), the scan is deskewed to that time,
 the iterated update runs, the scan is inserted into the map at the updated pose, and only then
 does IMU propagation continue. `finish()` processes scans still waiting at the end of the data
-when the missing IMU span is shorter than imu.max_gap_s (holding the last sample).
+when the missing IMU span is shorter than imu.max_gap_s (holding the last sample). With a camera
+handler registered with `max_delay_s > 0`, IMU samples are consumed only once they are that much
+older than the newest sample, so images stamped late can still be fused in order.
 
 Initialisation: IMU samples go to the static initialiser until a resting window is found (see
 imu.StaticInitializer); scans before that are dropped (counted). The first scan after
@@ -20,16 +22,20 @@ initialisation only builds the map.
 Time: stamps are int64 ns at the interface; inside, float64 seconds from `t0_ns` (the first
 record fed, unless given). Events carry both.
 
-Camera seam: `feed_image` counts frames and returns; a camera measurement model will plug into
-`esikf.iterated_update` next to the LiDAR model (see `_update_models`).
+Camera seam: `set_camera_handler(handler)` plugs a visual update in (e.g. estimator/vio.py):
+images are then queued like scans (at their true exposure time), the filter is propagated to
+that time and `handler.update(fs, frame, t_s)` runs its models through `esikf.iterated_update`;
+FrameProcessed events carry kind="camera". Without a handler `feed_image` only counts frames.
+Pending work (scans at their end time, images at their exposure time) is a time-ordered heap.
 """
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -37,9 +43,10 @@ import numpy as np
 from ..config import Config, ImuConfig
 from ..errors import CalibrationError, EstimatorError
 from ..types import CameraFrame, ImuSample, LidarScan
-from .deskew import cap_indices, deskew_points, transform_points, voxel_downsample_indices
+from .deskew import (cap_indices, deskew_points, transform_points, voxel_downsample_indices,
+                     voxel_first_indices)
 from .esikf import UpdateResult, iterated_update
-from .imu import ImuPropagator, StaticInit, StaticInitializer
+from .imu import ImuPropagator, ImuStep, StaticInit, StaticInitializer
 from .models.lidar_plane import LidarPlaneModel
 from .state import POSE_NAMES, FilterState, NavState, initial_covariance
 
@@ -124,6 +131,7 @@ class _Counters:
     degenerate_frames: int = 0
     psd_repairs: int = 0
     images_ignored: int = 0
+    images_late: int = 0
 
 
 class Estimator:
@@ -144,7 +152,11 @@ class Estimator:
         self.init = StaticInitializer(self.imu_cfg)
         self.prop = ImuPropagator(self.imu_cfg)
         self.counters = _Counters()
-        self._pending: deque[LidarScan] = deque()
+        self._pending: list = []  # heap of (process stamp ns, seq, kind, record)
+        self._seq = 0
+        self._camera = None  # camera handler (see set_camera_handler)
+        self._lag_ns = 0
+        self._imu_q: deque[ImuSample] = deque()
         self._steps: deque = deque(maxlen=int(2.0 * self.imu_cfg.rate_hz) + 64)
         self._subs: list[Callable] = []
         self._map_built = False
@@ -178,7 +190,20 @@ class Estimator:
         return None if self.fs is None else self.fs.marginal(POSE_NAMES)
 
     def feed_imu(self, s: ImuSample) -> None:
-        """One IMU sample (rad/s, m/s^2, IMU frame). Out-of-order samples are skipped and counted."""
+        """One IMU sample (rad/s, m/s^2, IMU frame). Out-of-order samples are skipped and counted.
+
+        With a processing lag (set_camera_handler(..., max_delay_s)) samples wait in a short queue
+        until they are older than the newest sample by the lag, so late-stamped images can still be
+        fused at their exposure time."""
+        self._t(s.stamp_ns)
+        if self._lag_ns <= 0:
+            self._consume_imu(s)
+            return
+        self._imu_q.append(s)
+        while self._imu_q and self._imu_q[0].stamp_ns <= s.stamp_ns - self._lag_ns:
+            self._consume_imu(self._imu_q.popleft())
+
+    def _consume_imu(self, s: ImuSample) -> None:
         t = self._t(s.stamp_ns)
         if self.fs is None:
             self._feed_init(s, t)
@@ -187,7 +212,7 @@ class Estimator:
             self.prop.counters.out_of_order += 1
             return
         self.prop.counters.samples += 1
-        while self._pending and self._t(self._pending[0].end_stamp_ns) <= t:
+        while self._pending and self._t(self._pending[0][0]) <= t:
             self._process_pending(t, s)
         t0 = time.perf_counter()
         self._steps.extend(self.prop.propagate_to(self.fs, t, s.gyro_rad_s, s.accel_m_s2))
@@ -210,23 +235,42 @@ class Estimator:
             log.warning("scan at %d ns ends before the filter time; skipped (feed records in stamp order)",
                         scan.stamp_ns)
             return
-        self._pending.append(scan)
+        self._push(scan.end_stamp_ns, "lidar", scan)
+
+    def set_camera_handler(self, handler, max_delay_s: float = 0.0) -> None:
+        """Camera seam. `handler` has `image_stamp_ns(frame) -> int` (true exposure time, ns) and
+        `update(fs: FilterState, frame, t_s) -> (timings: dict, health: dict)`, which runs the
+        camera measurement models through esikf.iterated_update. Images are then processed in time
+        order with the scans, after propagating the filter to their exposure time. `max_delay_s`:
+        how much later than its exposure time an image can arrive (camera time offset + jitter);
+        IMU propagation then lags the newest IMU sample by that much."""
+        self._camera = handler
+        self._lag_ns = int(round(max(0.0, float(max_delay_s)) * 1e9))
 
     def feed_image(self, frame: CameraFrame) -> None:
-        """Camera seam: images are counted and not used yet (LIO only)."""
+        """One camera image: queued for the camera handler, or counted and ignored (LIO only)."""
         self._t(frame.stamp_ns)
-        self.counters.images_ignored += 1
+        if self._camera is None or self.fs is None:
+            self.counters.images_ignored += 1
+            return
+        stamp = int(self._camera.image_stamp_ns(frame))
+        if self._t(stamp) <= self.fs.nav.t_s:
+            self.counters.images_late += 1
+            return
+        self._push(stamp, "camera", frame)
 
     def finish(self) -> None:
         """Process scans still waiting for IMU when the data ends (short extrapolation only)."""
+        while self._imu_q:
+            self._consume_imu(self._imu_q.popleft())
         while self._pending and self.fs is not None:
-            scan = self._pending[0]
-            if self._t(scan.end_stamp_ns) - self.fs.nav.t_s > self.imu_cfg.max_gap_s:
-                self._pending.popleft()
+            stamp = self._pending[0][0]
+            if self._t(stamp) - self.fs.nav.t_s > self.imu_cfg.max_gap_s:
+                heapq.heappop(self._pending)
                 self.counters.scans_dropped_at_end += 1
                 continue
             g, a = self.prop.last_input
-            self._process_pending(self._t(scan.end_stamp_ns), ImuSample(scan.end_stamp_ns, g, a))
+            self._process_pending(self._t(stamp), ImuSample(stamp, g, a))
         self.counters.scans_dropped_at_end += len(self._pending)
         self._pending.clear()
 
@@ -278,16 +322,47 @@ class Estimator:
                  res.n_samples, res.accel_norm_m_s2)
         self._emit(Initialized(res.t_s, stamp_ns, res.R_GI, res.gyro_bias, res.accel_bias, res.accel_norm_m_s2))
 
+    def _push(self, stamp_ns: int, kind: str, rec) -> None:
+        heapq.heappush(self._pending, (int(stamp_ns), self._seq, kind, rec))
+        self._seq += 1
+
     def _process_pending(self, t_next: float, s_next: ImuSample) -> None:
-        """Propagate to the first pending scan's end (input interpolated toward s_next), process it."""
-        scan = self._pending.popleft()
-        t_end = self._t(scan.end_stamp_ns)
+        """Propagate to the earliest job's time (input interpolated toward s_next) and process it."""
+        stamp, _, kind, rec = heapq.heappop(self._pending)
+        t_job = self._t(stamp)
         t0 = time.perf_counter()
-        g, a = self.prop.input_at(t_end, self.fs.nav.t_s, t_next, s_next.gyro_rad_s, s_next.accel_m_s2)
-        self._steps.extend(self.prop.propagate_to(self.fs, t_end, g, a))
+        g, a = self.prop.input_at(t_job, self.fs.nav.t_s, t_next, s_next.gyro_rad_s, s_next.accel_m_s2)
+        self._steps.extend(self.prop.propagate_to(self.fs, t_job, g, a))
         self._prop_ms += (time.perf_counter() - t0) * 1e3
         self._gap_since_frame |= self.prop.take_gap_flag()
-        self._process_scan(scan, t_end)
+        if kind == "lidar":
+            self._process_scan(rec, t_job)
+        else:
+            self._process_image(rec, t_job, stamp)
+
+    def _process_image(self, frame: CameraFrame, t_img: float, stamp_ns: int) -> None:
+        """Camera update through the handler; the IMU steps kept for deskew are re-anchored to the
+        corrected pose so the next scan's relative motion stays continuous."""
+        before = self.fs.nav
+        t0 = time.perf_counter()
+        timings, health = self._camera.update(self.fs, frame, t_img)
+        tm = {"propagate": self._prop_ms, **dict(timings or {})}
+        self._prop_ms = 0.0
+        tm["total"] = (time.perf_counter() - t0) * 1e3 + tm["propagate"]
+        self._rebase_steps(before, self.fs.nav)
+        nav = self.fs.nav
+        self._emit(FrameProcessed(t_img, stamp_ns, nav.R_GI, nav.p_GI, nav.v_G, tm, dict(health or {}),
+                                  cov_pose=self.fs.marginal(POSE_NAMES), kind="camera"))
+
+    def _rebase_steps(self, old: NavState, new: NavState) -> None:
+        """Apply the rigid correction new * old^-1 (in G) to the kept IMU steps."""
+        if not self._steps or (new.R_GI is old.R_GI and new.p_GI is old.p_GI):
+            return
+        dR = new.R_GI @ old.R_GI.T
+        steps = [ImuStep(st.t0_s, st.dt_s, dR @ st.R_GI, dR @ (st.p_GI - old.p_GI) + new.p_GI, dR @ st.v_G,
+                         st.w_I, dR @ st.a_G) for st in self._steps]
+        self._steps.clear()
+        self._steps.extend(steps)
 
     # ---- one scan ------------------------------------------------------------------------------
     def _process_scan(self, scan: LidarScan, t_end: float) -> None:
@@ -323,7 +398,8 @@ class Estimator:
         """(points (M,3) f64 in I at their own times, their times (s), indices of the update subset).
 
         The M points are the scan downsampled at lidar.map_insert_voxel_m (inserted into the map);
-        the update subset is that set downsampled again at lidar.downsample_voxel_m.
+        the update subset is that set downsampled again at lidar.downsample_voxel_m (first point
+        of each coarse voxel: one cheap unique instead of a second centroid pass).
         """
         lc = self.cfg.lidar
         p_L = scan.points_xyz[::lc.point_stride]
@@ -333,7 +409,7 @@ class Estimator:
         fine = lc.map_insert_voxel_m if 0.0 < lc.map_insert_voxel_m < lc.downsample_voxel_m else lc.downsample_voxel_m
         keep = voxel_downsample_indices(p_L, fine)
         p_L, dt = p_L[keep], dt[keep]
-        upd = np.arange(keep.size) if fine == lc.downsample_voxel_m else voxel_downsample_indices(p_L, lc.downsample_voxel_m)
+        upd = np.arange(keep.size) if fine == lc.downsample_voxel_m else voxel_first_indices(p_L, lc.downsample_voxel_m)
         p_I = transform_points(self.R_IL, self.p_IL, p_L)
         return p_I, self._t(scan.stamp_ns) + dt.astype(np.float64), upd
 

@@ -29,10 +29,13 @@ order (ties: imu, bias, ground truth, lidar, camera) with a bounded reorder buff
 Random streams are independent per sensor and per message (numpy SeedSequence([seed, stream, i])),
 so enabling a fault or the camera does not change the other sensors' data.
 
-Speed: messages are encoded, compressed and written by a worker thread while the main thread
-generates the next chunk (the bytes are the same as writing inline); MCAP chunks are lz4 when raw
-images are written ("auto": noisy raw images barely compress, zstd saved ~20 % for ~2x the
-writing CPU), zstd otherwise. The summary reports wall and process-CPU time per stage.
+Speed: MCAP chunks are lz4 when raw images are written ("auto": noisy raw images barely
+compress, zstd saved ~20 % of the file for ~2x the writing CPU), zstd otherwise. Optionally
+(`writer_thread=True`) messages are encoded, compressed and written by a worker thread while the
+main thread generates the next chunk (same bytes). It is off by default: Taichi kernel launches
+hold the GIL, so only the GIL-free parts (compression, file I/O, JPEG) can overlap, and on the
+2-core machine the thread cost ~8-10 % more CPU than it saved (benchmarks/bench_sim.py). The
+summary reports wall and process-CPU time per stage.
 """
 from __future__ import annotations
 
@@ -449,7 +452,7 @@ def simulate(scenario: "str | Scenario", out_path, *, seed: int = 0, duration_s:
              lidar: str = "avia", faults: "str | FaultSpec" = "", camera: bool = True,
              compressed_images: bool = False, start_moving: bool = False,
              rig: SensorRig | None = None, compression: str | None = "auto",
-             writer_thread: bool = True) -> dict:
+             writer_thread: bool = False) -> dict:
     """Simulate `scenario` (a name in SCENARIOS or a Scenario) into the MCAP file `out_path`.
 
     duration_s: seconds of recording (default: the scenario's, e.g. 20 s for demo; else the
@@ -457,7 +460,7 @@ def simulate(scenario: "str | Scenario", out_path, *, seed: int = 0, duration_s:
     compression: MCAP chunk codec "zstd" | "lz4" | None, or "auto": lz4 when raw images are
     written (sensor noise makes them nearly incompressible: zstd saves ~20 % of the file for
     ~2x the writing CPU), zstd otherwise. writer_thread: encode, compress and write in a worker
-    thread overlapping the generation (same bytes either way).
+    thread overlapping the generation (same bytes either way; see the module docstring).
     Same arguments -> byte-identical file. Returns a summary dict (counts, duration, path length,
     peak angular rate, file size, wall time, real-time factor, per-stage wall and CPU timings).
     """
