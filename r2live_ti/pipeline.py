@@ -72,7 +72,8 @@ class _Collector:
         name = type(event).__name__
         if name == "MapUpdated" and self.dense is not None and self.p_GI:
             self.dense.add(np.asarray(event.points_G, np.float32), getattr(event, "rgb", None),
-                           getattr(event, "intensity", None), sensor_p_G=self.p_GI[-1])
+                           getattr(event, "intensity", None), sensor_p_G=self.p_GI[-1],
+                           rgb_mask=getattr(event, "rgb_mask", None))
             return
         if name != "FrameProcessed":
             return
@@ -133,7 +134,7 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     _write_text(out / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
     # 2. estimator and its map, events collected
     lidar_map = VoxelMap(cfg.map, cfg.lidar, backend=backend)
-    est = Estimator(cfg, calib, lidar_map)
+    est = Estimator(cfg, calib, lidar_map, camera=use_camera)
     stop = stop or threading.Event()
     state = _RunState(src, est, cfg, use_camera=use_camera and cfg.camera.enabled)
     if cfg.output.write_map:

@@ -84,6 +84,8 @@ class FrameProcessed:
 class MapUpdated:
     stamp_s: float
     points_G: np.ndarray  # (N, 3) float32, the points just inserted
+    rgb: np.ndarray | None = None  # (N, 3) uint8 colours from the last camera image
+    rgb_mask: np.ndarray | None = None  # (N,) bool: which points the camera saw (valid rgb)
 
 
 def _rigid(T, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -137,7 +139,10 @@ class _Counters:
 class Estimator:
     """LiDAR-inertial ESIKF over a voxel map (R2LIVE Section IV); see the module docstring."""
 
-    def __init__(self, config: Config, calibration: dict | None, lidar_map, *, t0_ns: int | None = None):
+    def __init__(self, config: Config, calibration: dict | None, lidar_map, *, t0_ns: int | None = None,
+                 camera: bool = True):
+        """`camera`: fuse images (Section IV-H) when the calibration has a "camera" entry and
+        camera.enabled is set; False gives LiDAR-inertial odometry only."""
         self.cfg = config
         self.map = lidar_map
         calib = dict(calibration or {})
@@ -163,6 +168,8 @@ class Estimator:
         self._last_imu_ns: int | None = None
         self._prop_ms = 0.0
         self._gap_since_frame = False
+        if camera and config.camera.enabled and "camera" in calib:
+            self._enable_camera(calib)
 
     # ---- public API ----------------------------------------------------------------------------
     def subscribe(self, callback: Callable) -> Callable[[], None]:
@@ -236,6 +243,12 @@ class Estimator:
                         scan.stamp_ns)
             return
         self._push(scan.end_stamp_ns, "lidar", scan)
+
+    def _enable_camera(self, calib: dict) -> None:
+        from .vio import CameraUpdateHandler, VisualFrontEnd  # noqa: PLC0415 - OpenCV only when used
+
+        handler = CameraUpdateHandler(VisualFrontEnd(self.cfg, calib), self.cfg, emit=self._emit)
+        self.set_camera_handler(handler, handler.max_delay_s)
 
     def set_camera_handler(self, handler, max_delay_s: float = 0.0) -> None:
         """Camera seam. `handler` has `image_stamp_ns(frame) -> int` (true exposure time, ns) and
@@ -479,7 +492,9 @@ class Estimator:
         tm["evict"] = (time.perf_counter() - t1) * 1e3
         health.update(n_inserted=n_ins, map_voxels=int(self.map.num_voxels))
         if n_ins:
-            self._emit(MapUpdated(t_end, pts_G))
+            coloured = self._camera.colour(pts_G) if hasattr(self._camera, "colour") else None
+            rgb, mask = coloured if coloured is not None else (None, None)
+            self._emit(MapUpdated(t_end, pts_G, rgb, mask))
 
     def _finish_frame(self, scan: LidarScan, t_end: float, tm: dict, health: dict) -> None:
         ch = self.fs.check()

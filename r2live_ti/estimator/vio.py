@@ -200,3 +200,57 @@ class VisualFrontEnd:
 
 
 __all__ = ["VisualFrontEnd", "ImageProcessed", "camera_pose", "to_rgb"]
+
+
+class CameraUpdateHandler:
+    """Adapter between the estimator's camera seam (`Estimator.set_camera_handler`) and the front end.
+
+    Each image, at its true exposure time (stamp - camera_time_offset_s), runs one camera-only
+    propagate-and-update step (m_l = 0, R2LIVE Section IV-I): KLT tracking, the reprojection model
+    of the visible landmarks through `esikf.iterated_update`, then triangulation of new landmarks
+    at the updated pose. It keeps the last image and camera pose so the LiDAR map points inserted
+    next can be coloured (`colour`).
+    """
+
+    def __init__(self, frontend: VisualFrontEnd, config: Config, emit=None):
+        self.vio = frontend
+        self.cfg = config
+        self.emit = emit
+        self._last_R_GC: np.ndarray | None = None
+        self._last_image: tuple[np.ndarray, str, NavState] | None = None
+
+    @property
+    def max_delay_s(self) -> float:
+        """How late an image may arrive after its exposure time: the camera time offset plus two IMU
+        periods (an image stamped with the same time as an IMU sample may come after it)."""
+        return max(0.0, float(self.vio.time_offset_s)) + 2.0 / float(self.cfg.imu.rate_hz)
+
+    def image_stamp_ns(self, frame: CameraFrame) -> int:
+        return int(frame.stamp_ns - round(float(self.vio.time_offset_s) * 1e9))
+
+    def update(self, fs, frame: CameraFrame, t_s: float) -> tuple[dict, dict]:
+        from .esikf import iterated_update  # noqa: PLC0415 - avoids an import cycle at module load
+
+        nav = fs.nav
+        R_GC = nav.R_GI @ nav.R_IC
+        R_prev_cur = None if self._last_R_GC is None else self._last_R_GC.T @ R_GC
+        tf = self.vio.prepare(frame, t_s, R_prev_cur=R_prev_cur)
+        models = self.vio.models(tf, fs.nav, fs.P)
+        f = self.cfg.filter
+        res = iterated_update(fs, models, f.max_iterations, f.convergence_eps) if models else None
+        self.vio.after_update(tf, fs.nav, res)
+        self._last_R_GC = fs.nav.R_GI @ fs.nav.R_IC
+        self._last_image = (np.asarray(frame.image), frame.encoding, fs.nav)
+        if self.emit is not None:
+            self.emit(self.vio.event(tf, frame))
+        health = dict(self.vio.health)
+        if res is not None:
+            health.update(iterations=res.iterations, converged=res.converged, updated=res.updated)
+        return dict(self.vio.timings_ms), health
+
+    def colour(self, points_G: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rgb (N,3) uint8, mask) for map points seen in the last image, or None before any image."""
+        if self._last_image is None:
+            return None
+        image, encoding, nav = self._last_image
+        return self.vio.colour_points(points_G, nav, image, encoding)
