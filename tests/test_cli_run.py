@@ -69,3 +69,24 @@ def test_run_is_deterministic(lio_run, demo_recording, tmp_path):
 def test_run_on_missing_recording_is_one_line_error(tmp_path):
     p = mapper("run", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "o"))
     assert p.returncode == 1 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+
+
+@pytest.mark.slow
+def test_livo_run_fuses_images_and_colours_the_map(demo_recording, tmp_path):
+    from r2live_ti.io.export.ply import read_ply
+
+    out = tmp_path / "livo"
+    p = mapper("run", str(demo_recording), "--out", str(out), "--no-progress")
+    assert p.returncode == 0, p.stderr[-3000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["counts"]["camera"] >= 150  # 20 Hz over 8 s
+    with open(out / "health.csv") as f:
+        cam = [r for r in csv.DictReader(f) if r["kind"] == "camera"]
+    used = [int(r["n_used"]) for r in cam if r.get("n_used")]
+    assert len(used) > 50 and np.median(used) >= 20  # reprojection updates really ran
+    assert rep["accuracy"]["ate_rmse_m"] < 0.10
+    cloud = read_ply(out / "map.ply")
+    assert cloud.xyz.shape[0] == rep["map"]["points"] > 1000
+    # camera colours, not the height ramp: many distinct colours and grey-ish textured walls
+    assert np.unique(cloud.rgb, axis=0).shape[0] > 1000
+    assert (out / "report.html").stat().st_size > 10_000
