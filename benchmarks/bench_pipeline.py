@@ -2,8 +2,9 @@
 
 For each simulated recording (Avia-like and spinning velodyne32 by default) it runs
 `r2live_ti.pipeline.run` with the default configuration in a fresh process and reports
-- per-stage medians / p95 / p99 in ms per LiDAR frame (from the run's timings.csv; stage names are
-  the estimator's: preprocess, deskew, propagate, update, map_insert, evict, total, ...),
+- per-stage medians / p95 / p99 in ms per frame, by frame kind (lidar scans; camera images once the
+  camera update runs), from the run's timings.csv; stage names are the estimator's (preprocess,
+  deskew, propagate, update, map_insert, evict, total; track, landmarks, ... for images),
 - the real-time factor of the processing loop (decoding included: records are decoded while the
   loop iterates the source) and of the whole `run()` call (results folder, map.ply, report included),
 - peak RSS of the process (resource.getrusage ru_maxrss) and, with --tracemalloc, the peak of
@@ -40,16 +41,19 @@ NA_CAMERA = "n/a (camera update not yet implemented)"
 # ---------------------------------------------------------------------------------------------
 
 def _stage_table(timings_csv: Path) -> tuple[dict, dict]:
-    """Per-stage stats over all frames, and the number of frames of each kind."""
+    """Per-stage stats keyed "kind/stage" (kind = lidar | camera | ...), and the frames of each kind."""
     with open(timings_csv) as f:
         rows = list(csv.DictReader(f))
     kinds: dict[str, int] = {}
     for r in rows:
-        kinds[r.get("kind", "lidar")] = kinds.get(r.get("kind", "lidar"), 0) + 1
+        kinds[r.get("kind") or "lidar"] = kinds.get(r.get("kind") or "lidar", 0) + 1
     stages = [k for k in (rows[0].keys() if rows else []) if k not in ("stamp_s", "kind")]
     out = {}
-    for s in stages:
-        out[s] = stats_ms([float(r[s]) for r in rows if r.get(s) not in (None, "")])
+    for kind in kinds:
+        for s in stages:
+            v = [float(r[s]) for r in rows if (r.get("kind") or "lidar") == kind and r.get(s) not in (None, "")]
+            if v:
+                out[f"{kind}/{s}"] = stats_ms(v)
     return out, kinds
 
 
@@ -107,7 +111,7 @@ def _run_case(args, case) -> dict:
     print(f"[bench] running {case['name']} on {path.name}", file=sys.stderr, flush=True)
     res = run_child(Path(__file__), extra)
     res.update(case=case["name"], use_camera=case["use_camera"], recording=path.name,
-               points_per_scan=None, path_length_m=summary.get("path_length_m"), file_mb=summary.get("file_mb"))
+               path_length_m=summary.get("path_length_m"), file_mb=summary.get("file_mb"))
     return res
 
 
@@ -115,12 +119,14 @@ def _stage_rows(results: list[dict]) -> list[list]:
     rows = []
     for r in results:
         if r["use_camera"] and r["camera_frames_processed"] == 0:
-            rows.append([r["case"], NA_CAMERA, "", "", "", ""])
+            rows.append([r["case"], NA_CAMERA, "", "", "", "", ""])
             continue
-        names = [s for s in STAGE_ORDER if s in r["stages"]] + sorted(set(r["stages"]) - set(STAGE_ORDER))
-        for s in names:
-            st = r["stages"][s]
-            rows.append([r["case"], s, st["median"], st["p95"], st["p99"], st["n"]])
+        for kind in r["kinds"]:
+            names = [k.split("/", 1)[1] for k in r["stages"] if k.startswith(kind + "/")]
+            names = [s for s in STAGE_ORDER if s in names] + sorted(set(names) - set(STAGE_ORDER))
+            for s in names:
+                st = r["stages"][f"{kind}/{s}"]
+                rows.append([r["case"], kind, s, st["median"], st["p95"], st["p99"], st["n"]])
     return rows
 
 
@@ -140,8 +146,9 @@ def report(results: list[dict], args, m: dict) -> str:
     cmd = (f"python3 benchmarks/bench_pipeline.py --scenario {args.scenario} --duration {args.duration:g} "
            f"--lidars {' '.join(args.lidars)}{' --no-livo' if args.no_livo else ''} --write docs/benchmarks.md")
     lines = [f"Machine: {machine_line(m)}.", "", f"Regenerate: `{cmd}`", "",
-             "Per-stage latency per LiDAR frame (ms; `total` is the whole frame, the other stages are its parts):",
-             "", markdown_table(["run", "stage", "median ms", "p95 ms", "p99 ms", "frames"], _stage_rows(results)),
+             "Per-stage latency per frame (ms), by frame kind (lidar = one scan, camera = one image); `total` is "
+             "the whole frame, the other stages are its parts:",
+             "", markdown_table(["run", "frame", "stage", "median ms", "p95 ms", "p99 ms", "frames"], _stage_rows(results)),
              "", "Whole run (loop = decoding + estimator, real-time factor = recording seconds / wall seconds; "
              "run = the whole `pipeline.run()` call incl. results folder, map.ply and report; process CPU = user+system "
              "CPU seconds of the run's process (Taichi init and compile included; less sensitive to other load than "

@@ -50,3 +50,8 @@ def test_bad_config_is_one_line_error_exit_1(tmp_path):
 def test_debug_shows_traceback(tmp_path):
     p = mapper("--debug", "inspect", str(tmp_path / "nope.mcap"))
     assert p.returncode == 1 and "Traceback" in p.stderr
+
+
+def test_usage_error_is_one_line_exit_1():
+    p = mapper("simulate", "nowhere")
+    assert p.returncode == 1 and len(p.stderr.strip().splitlines()) == 1 and "invalid choice" in p.stderr

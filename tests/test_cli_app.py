@@ -51,14 +51,14 @@ def test_export_crop_voxel_and_pcd(demo_recording, tmp_path):
     out = tmp_path / "r"
     assert mapper("run", str(demo_recording), "--out", str(out), "--no-camera", "--no-progress").returncode == 0
     full = read_ply(out / "map.ply")
-    p = mapper("export", str(out), "--format", "pcd", "--voxel", "0.25", "--crop", "-2,-3,-1,2,3,3",
+    p = mapper("export", str(out), "--format", "pcd", "--voxel", "0.25", "--crop=-2,-3,-1,2,3,3",
                "--out", str(tmp_path / "crop.pcd"))
     assert p.returncode == 0, p.stderr
     crop = read_pcd(tmp_path / "crop.pcd")
     xyz = crop.xyz if hasattr(crop, "xyz") else crop["xyz"]
     assert 0 < xyz.shape[0] < full.xyz.shape[0]
     assert np.all(xyz >= np.array([-2, -3, -1]) - 1e-4) and np.all(xyz <= np.array([2, 3, 3]) + 1e-4)
-    bad = mapper("export", str(out), "--crop", "1,2,3")
+    bad = mapper("export", str(out), "--crop=1,2,3")
     assert bad.returncode == 1 and "6 numbers" in bad.stderr
 
 
@@ -78,6 +78,6 @@ def test_profile_prints_kernel_and_stage_tables(demo_recording, tmp_path):
     p = mapper("profile", str(demo_recording), "--out", str(tmp_path / "prof"), "--no-camera", "--end", "4")
     assert p.returncode == 0, p.stderr[-2000:]
     assert "per kernel" in p.stdout and "per stage" in p.stdout
-    kernel_rows = p.stdout.split("per kernel")[1].split("per stage")[0].strip().splitlines()[2:]
+    kernel_rows = p.stdout.split("per kernel")[1].split("per stage")[0].strip().splitlines()[3:]
     assert len(kernel_rows) >= 3  # several Taichi kernels were profiled with counts and times
     assert all(int(r.split()[1]) > 0 for r in kernel_rows)

@@ -164,12 +164,19 @@ def _arch_arg(p) -> None:
                    help="Taichi backend for the kernels (default: cpu)")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors are one line on stderr with exit code 1, like every other CLI error."""
+
+    def error(self, message):  # noqa: D401 - argparse API
+        self.exit(1, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=PROG, description="ROS-free LiDAR-inertial-visual odometry and dense mapping (R2LIVE).")
+    ap = _Parser(prog=PROG, description="ROS-free LiDAR-inertial-visual odometry and dense mapping (R2LIVE).")
     ap.add_argument("--version", action="store_true", help="print the version and the Taichi backend, then exit")
     ap.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     ap.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
-    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     p = sub.add_parser("dump-config", help="write the full default config with every parameter documented")
     p.add_argument("--config", help="start from this YAML file instead of the defaults")
@@ -232,7 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("results", help="results folder of a run")
     p.add_argument("--format", default="ply", choices=["ply", "pcd"])
     p.add_argument("--voxel", type=float, default=None, help="coarser voxel edge (m)")
-    p.add_argument("--crop", default=None, help="xmin,ymin,zmin,xmax,ymax,zmax (m, world frame)")
+    p.add_argument("--crop", default=None, help="xmin,ymin,zmin,xmax,ymax,zmax (m, world frame); "
+                   "write --crop=-1,... when the first value is negative")
     p.add_argument("--out", default=None, help="output file (default RESULTS/map_export.FORMAT)")
     p.set_defaults(func=cmd_export)
 

@@ -199,7 +199,80 @@ class VisualFrontEnd:
         return rgb_out, mask
 
 
-__all__ = ["VisualFrontEnd", "ImageProcessed", "camera_pose", "to_rgb"]
+class LidarDepthLookup:
+    """LiDAR-map depth prior for new landmarks (Section IV-H: visual landmarks on the LiDAR map).
+
+    Keeps the world points (G, m) of the last `keep_scans` inserted scans. `prepare(R_GC, p_GC)`
+    projects them into the camera at a keyframe pose and keeps the nearest depth per cell of
+    `cell_px` pixels (a coarse z-buffer); calling the lookup with (ray_origin_G, unit ray_dir_G)
+    then returns the distance (m) along the ray to that cell's nearest point, or None when the cell
+    saw no point, the ray is behind the camera, or the cell's depths disagree by more than
+    `max_spread_rel` of the depth (a depth edge). Matches `vision.landmarks.DepthLookup`.
+    """
+
+    def __init__(self, camera: CameraModel, *, keep_scans: int = 10, cell_px: int = 8,
+                 max_spread_rel: float = 0.1, max_points: int = 400_000):
+        self.camera = camera
+        self.keep_scans = int(keep_scans)
+        self.cell_px = int(cell_px)
+        self.max_spread_rel = float(max_spread_rel)
+        self.max_points = int(max_points)
+        self._scans: list[np.ndarray] = []
+        self._pose: tuple[np.ndarray, np.ndarray] | None = None
+        self._ncols = (camera.width + self.cell_px - 1) // self.cell_px
+        ncells = self._ncols * ((camera.height + self.cell_px - 1) // self.cell_px)
+        self._zmin = np.full(ncells, np.inf)
+        self._zmax = np.full(ncells, -np.inf)
+
+    def __len__(self) -> int:
+        return int(sum(s.shape[0] for s in self._scans))
+
+    def add_points(self, points_G: np.ndarray) -> None:
+        """Remember one inserted scan's world points (N, 3) m."""
+        pts = np.asarray(points_G, np.float64).reshape(-1, 3)
+        if pts.shape[0]:
+            self._scans.append(pts)
+        while len(self._scans) > self.keep_scans or (len(self._scans) > 1 and len(self) > self.max_points):
+            self._scans.pop(0)
+
+    def prepare(self, R_GC: np.ndarray, p_GC: np.ndarray) -> int:
+        """Build the z-buffer at camera pose (R_GC, p_GC); returns the number of points in view."""
+        self._pose = (np.asarray(R_GC, np.float64), np.asarray(p_GC, np.float64))
+        self._zmin.fill(np.inf)
+        self._zmax.fill(-np.inf)
+        if not self._scans:
+            return 0
+        p_C = (np.concatenate(self._scans) - self._pose[1]) @ self._pose[0]       # R_GC^T (P - p_GC)
+        p_C = p_C[p_C[:, 2] > 0.05]
+        px = self.camera.project(p_C)
+        ok = self.camera.in_image(px)
+        uv, z = np.floor(px[ok]).astype(np.int64), p_C[ok, 2]
+        cell = (uv[:, 1] // self.cell_px) * self._ncols + uv[:, 0] // self.cell_px
+        np.minimum.at(self._zmin, cell, z)
+        np.maximum.at(self._zmax, cell, z)
+        return int(z.size)
+
+    def __call__(self, ray_origin_G: np.ndarray, ray_dir_G: np.ndarray) -> float | None:
+        if self._pose is None:
+            return None
+        R_GC, p_GC = self._pose
+        if np.linalg.norm(np.asarray(ray_origin_G) - p_GC) > 1e-6:    # prepared for another pose
+            return None
+        u_C = R_GC.T @ np.asarray(ray_dir_G, np.float64)
+        if u_C[2] <= 1e-6:
+            return None
+        px = self.camera.project(u_C[None] / u_C[2])
+        if not bool(self.camera.in_image(px)[0]):
+            return None
+        u, v = int(px[0, 0]), int(px[0, 1])
+        c = (v // self.cell_px) * self._ncols + u // self.cell_px
+        z0, z1 = self._zmin[c], self._zmax[c]
+        if not np.isfinite(z0) or z1 - z0 > self.max_spread_rel * z0:
+            return None
+        return float(z0 / u_C[2])
+
+
+__all__ = ["VisualFrontEnd", "ImageProcessed", "LidarDepthLookup", "camera_pose", "to_rgb"]
 
 
 class CameraUpdateHandler:
@@ -218,6 +291,9 @@ class CameraUpdateHandler:
         self.emit = emit
         self._last_R_GC: np.ndarray | None = None
         self._last_image: tuple[np.ndarray, str, NavState] | None = None
+        # LiDAR depth prior for new landmarks, fed by the map points passed to `colour` (unless the
+        # front end was given its own depth lookup)
+        self.depth = LidarDepthLookup(frontend.camera) if frontend.depth_lookup is None else None
 
     @property
     def max_delay_s(self) -> float:
@@ -238,6 +314,12 @@ class CameraUpdateHandler:
         models = self.vio.models(tf, fs.nav, fs.P)
         f = self.cfg.filter
         res = iterated_update(fs, models, f.max_iterations, f.convergence_eps) if models else None
+        if self.depth is not None:
+            if tf.is_keyframe and len(self.depth):
+                self.depth.prepare(*camera_pose(fs.nav))   # the pose after_update registers the keyframe at
+                self.vio.depth_lookup = self.depth
+            else:
+                self.vio.depth_lookup = None
         self.vio.after_update(tf, fs.nav, res)
         self._last_R_GC = fs.nav.R_GI @ fs.nav.R_IC
         self._last_image = (np.asarray(frame.image), frame.encoding, fs.nav)
@@ -249,7 +331,11 @@ class CameraUpdateHandler:
         return dict(self.vio.timings_ms), health
 
     def colour(self, points_G: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """(rgb (N,3) uint8, mask) for map points seen in the last image, or None before any image."""
+        """(rgb (N,3) uint8, mask) for map points seen in the last image, or None before any image.
+        The points (G, m; the estimator passes each scan's inserted points) also feed the LiDAR
+        depth prior of new landmarks."""
+        if self.depth is not None:
+            self.depth.add_points(points_G)
         if self._last_image is None:
             return None
         image, encoding, nav = self._last_image

@@ -16,6 +16,9 @@ Per frame, `frame_quads` packs, for camera centre o, the quads sorted by their e
 from o (a lower bound of any hit distance) with the constants of the per-pixel rectangle test.
 Column layout: kernels/raycast.py QS_* (normal, axis_u, axis_v, size_u, size_v,
 n . (corner - o), (o - corner) . u, (o - corner) . v, distance bound, quad id, bounding sphere).
+
+`cull_reference` is the NumPy reference of the two culling kernels (parity-tested); the tiled
+render itself is checked against the grid walk and the brute-force `raycast.render_reference`.
 """
 from __future__ import annotations
 

@@ -1,0 +1,135 @@
+"""LiDAR-inertial-visual odometry (LIVO) vs LiDAR-inertial (LIO) on seeded simulations (issue 5).
+
+    python benchmarks/bench_livo.py                          # all cases, recordings cached in --cache
+    python benchmarks/bench_livo.py --only tunnel demo       # a subset
+    python benchmarks/bench_livo.py --cache /tmp/v3cache --json out.json
+
+Cases (name: scenario, seed, seconds, faults):
+    tunnel          tunnel 1 35 s            (LiDAR-degenerate along the corridor axis)
+    demo            demo   3 14 s
+    demo_camblock   demo   3 14 s  camera_block:6-11   (camera covered for 5 s)
+    demo_lidarblock demo   3 14 s  lidar_block:6-9     (LiDAR blocked for 3 s)
+
+Each recording runs twice through `r2live_ti.pipeline.run` (use_camera False / True). Prints a
+markdown accuracy table (ATE after SE(3) alignment, max error, frames, divergence flags) and the
+per-image camera-update stage times (ms, median / p95 / max after `--warmup` images). Recordings
+are simulated once (JPEG images) into the cache folder; delete it to re-simulate.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+CASES = {
+    "tunnel": dict(scenario="tunnel", seed=1, duration_s=35.0, faults=""),
+    "demo": dict(scenario="demo", seed=3, duration_s=14.0, faults=""),
+    "demo_camblock": dict(scenario="demo", seed=3, duration_s=14.0, faults="camera_block:6-11"),
+    "demo_lidarblock": dict(scenario="demo", seed=3, duration_s=14.0, faults="lidar_block:6-9"),
+}
+# file names shared with tests/test_livo_scenario.py's optional cache (R2LIVE_LIVO_CACHE)
+FILES = {"tunnel": "tunnel_s1_35.mcap", "demo": "demo_s3_14.mcap",
+         "demo_camblock": "demo_s3_14_camblock.mcap", "demo_lidarblock": "demo_s3_14_lidarblock.mcap"}
+STAGES = ("track", "visible", "models", "landmarks", "propagate", "total")
+
+
+def recording(name: str, cache: Path) -> Path:
+    """The cached recording of case `name` (simulated on first use)."""
+    from r2live_ti.sim import simulate
+
+    path = cache / FILES[name]
+    if not path.exists():
+        kw = dict(CASES[name])
+        sc = kw.pop("scenario")
+        cache.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        simulate(sc, path, compressed_images=True, **kw)
+        print(f"simulated {name} in {time.perf_counter() - t0:.0f} s -> {path}", file=sys.stderr)
+    return path
+
+
+def run_case(path: Path, use_camera: bool) -> dict:
+    """One pipeline run: accuracy, counts, divergence and the camera-frame timing rows."""
+    import csv
+
+    from r2live_ti.pipeline import run
+
+    out = Path(tempfile.mkdtemp(prefix="livo_"))
+    t0 = time.perf_counter()
+    res = run(path, out, use_camera=use_camera)
+    wall = time.perf_counter() - t0
+    acc = res.report.get("accuracy", {})
+    with open(out / "health.csv") as fh:
+        health = list(csv.DictReader(fh))
+    with open(out / "timings.csv") as fh:
+        timings = [r for r in csv.DictReader(fh) if r.get("kind") == "camera"]
+    diverged = sum(1 for h in health if h.get("diverged") not in (None, "", "0"))
+    return {"ate_rmse_m": acc.get("ate_rmse_m"), "ate_max_m": acc.get("ate_max_m"),
+            "rot_rmse_deg": acc.get("ate_rot_rmse_deg"), "frames": res.report["counts"]["frames"],
+            "diverged": diverged, "wall_s": wall, "camera_timings": timings,
+            "n_used": [float(h["n_used"]) for h in health if h.get("kind") == "camera" and h.get("n_used")]}
+
+
+def stage_rows(timings: list[dict], warmup: int) -> list[list]:
+    rows = []
+    t = timings[warmup:]
+    for s in STAGES:
+        v = np.array([float(r[s]) for r in t if r.get(s) not in (None, "")])
+        if v.size:
+            rows.append([s, f"{np.median(v):.2f}", f"{np.percentile(v, 95):.2f}", f"{v.max():.2f}", v.size])
+    return rows
+
+
+def table(headers: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _f(x, d=3):
+    return "-" if x is None else f"{x:.{d}f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "r2live_livo_cache")
+    ap.add_argument("--only", nargs="*", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--warmup", type=int, default=10, help="images skipped in the timing table")
+    ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    args = ap.parse_args()
+
+    from r2live_ti import runtime
+    runtime.init(args.arch)
+    rows, timing_tables, dump = [], [], {}
+    for name in args.only:
+        path = recording(name, args.cache)
+        c = CASES[name]
+        for cam in (False, True):
+            r = run_case(path, cam)
+            mode = "LIVO" if cam else "LIO"
+            dump[f"{name}/{mode}"] = {k: v for k, v in r.items() if k != "camera_timings"}
+            rows.append([name, c["seed"], f"{c['duration_s']:g}", c["faults"] or "-", mode, _f(r["ate_rmse_m"]),
+                         _f(r["ate_max_m"]), _f(r["rot_rmse_deg"], 2), r["frames"], r["diverged"], f"{r['wall_s']:.0f}"])
+            if cam and r["camera_timings"]:
+                timing_tables.append((name, stage_rows(r["camera_timings"], args.warmup),
+                                      np.median(r["n_used"]) if r["n_used"] else float("nan")))
+                dump[f"{name}/LIVO"]["stages"] = stage_rows(r["camera_timings"], args.warmup)
+            print(f"{name} {mode}: ATE {_f(r['ate_rmse_m'])} m ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+    print("\n## Accuracy (ATE after SE(3) alignment)\n")
+    print(table(["case", "seed", "s", "faults", "mode", "ATE rmse m", "ATE max m", "rot rmse deg", "frames",
+                 "diverged", "wall s"], rows))
+    for name, trows, used in timing_tables:
+        print(f"\n## Per-image camera update, {name} (ms; median landmarks used {used:.0f})\n")
+        print(table(["stage", "median", "p95", "max", "images"], trows))
+    if args.json:
+        args.json.write_text(json.dumps(dump, indent=2, default=float))
+
+
+if __name__ == "__main__":
+    main()
