@@ -81,3 +81,15 @@ def test_profile_prints_kernel_and_stage_tables(demo_recording, tmp_path):
     kernel_rows = p.stdout.split("per kernel")[1].split("per stage")[0].strip().splitlines()[3:]
     assert len(kernel_rows) >= 3  # several Taichi kernels were profiled with counts and times
     assert all(int(r.split()[1]) > 0 for r in kernel_rows)
+
+
+@pytest.mark.slow
+def test_demo_simulates_maps_and_says_where_the_files_are(tmp_path):
+    p = mapper("demo", "--out", str(tmp_path / "demo"), "--duration", "5", "--no-progress")
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = tmp_path / "demo" / "results"
+    assert str(res) in p.stdout and "ATE RMSE" in p.stdout
+    for name in ("trajectory.tum", "map.ply", "report.json", "report.html", "timings.csv", "health.csv", "config.yaml"):
+        assert (res / name).is_file(), name
+    rep = json.loads((res / "report.json").read_text())
+    assert rep["counts"]["camera"] > 0 and rep["accuracy"]["ate_rmse_m"] < 0.10
