@@ -6,6 +6,7 @@
 
 Cases (name: scenario, seed, seconds, faults):
     tunnel          tunnel 1 35 s            (LiDAR-degenerate along the corridor axis)
+    tunnel20        tunnel 1 20 s            (the recording of tests/test_livo_scenario.py)
     demo            demo   3 14 s
     demo_camblock   demo   3 14 s  camera_block:6-11   (camera covered for 5 s)
     demo_lidarblock demo   3 14 s  lidar_block:6-9     (LiDAR blocked for 3 s)
@@ -28,12 +29,13 @@ import numpy as np
 
 CASES = {
     "tunnel": dict(scenario="tunnel", seed=1, duration_s=35.0, faults=""),
+    "tunnel20": dict(scenario="tunnel", seed=1, duration_s=20.0, faults=""),
     "demo": dict(scenario="demo", seed=3, duration_s=14.0, faults=""),
     "demo_camblock": dict(scenario="demo", seed=3, duration_s=14.0, faults="camera_block:6-11"),
     "demo_lidarblock": dict(scenario="demo", seed=3, duration_s=14.0, faults="lidar_block:6-9"),
 }
 # file names shared with tests/test_livo_scenario.py's optional cache (R2LIVE_LIVO_CACHE)
-FILES = {"tunnel": "tunnel_s1_35.mcap", "demo": "demo_s3_14.mcap",
+FILES = {"tunnel": "tunnel_s1_35.mcap", "tunnel20": "tunnel_s1_20.mcap", "demo": "demo_s3_14.mcap",
          "demo_camblock": "demo_s3_14_camblock.mcap", "demo_lidarblock": "demo_s3_14_lidarblock.mcap"}
 STAGES = ("track", "visible", "models", "landmarks", "propagate", "total")
 

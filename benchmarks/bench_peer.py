@@ -229,6 +229,7 @@ def report(rows: list[dict], args, m: dict) -> str:
     cmd = "python3 benchmarks/bench_peer.py " + ("--full " if args.full else "") + \
         ("" if args.cases is None else "--cases " + " ".join(args.cases) + " ") + \
         ("" if args.kiss_configs == ["default"] else "--kiss-configs " + " ".join(args.kiss_configs) + " ") + \
+        ("--livo " if args.livo else "") + ("" if args.section == "peer" else f"--section {args.section} ") + \
         "--write docs/benchmarks.md"
     lines = [f"Machine: {machine_line(m)}.", "", f"Regenerate: `{cmd}`", "",
              markdown_table(["recording", "method", "ATE RMSE m", "ATE rot deg", "RPE 10 m %", "RPE 100 m %",
@@ -254,7 +255,8 @@ def main(argv=None) -> int:
     ap.add_argument("--kiss-configs", nargs="+", default=["default"],
                     help="KISS-ICP configurations to run: 'default' (its defaults) and/or YAML files in its format, "
                          "e.g. benchmarks/kiss_icp_indoor.yaml")
-    ap.add_argument("--write", type=Path, help="write the table into this markdown file's 'peer' section")
+    ap.add_argument("--write", type=Path, help="write the table into this markdown file's section (--section)")
+    ap.add_argument("--section", default="peer", help="docs section name (default 'peer'; the LIVO table uses peer_livo)")
     ap.add_argument("--kiss-config", help=argparse.SUPPRESS)
     ap.add_argument("--child-out", help=argparse.SUPPRESS)
     ap.add_argument("--mode", choices=["ours", "kiss"], help=argparse.SUPPRESS)
@@ -271,7 +273,8 @@ def main(argv=None) -> int:
     text = report(rows, args, m)
     print(text)
     if args.write:
-        write_doc_section(args.write, "peer", "## Side by side with KISS-ICP\n\n" + text)
+        title = "## Side by side with LIVO (camera update on)" if args.livo else "## Side by side with KISS-ICP"
+        write_doc_section(args.write, args.section, title + "\n\n" + text)
     return 0
 
 

@@ -143,6 +143,18 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def _git_head() -> str:
+    """Short HEAD of the repository, '+dirty' when the working tree has uncommitted changes."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (head or "?") + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "?"
+
+
 def _version(v) -> str:
     return ".".join(map(str, v)) if isinstance(v, tuple) else str(v)
 
@@ -159,7 +171,7 @@ def machine() -> dict:
         pass
     return {"cpu": _cpu_model(), "cores": os.cpu_count(), "load_avg": os.getloadavg(), "mem_gb": mem_gb,
             "python": platform.python_version(), "taichi": _version(taichi.__version__), "numpy": np.__version__,
-            "platform": platform.platform(), "sim_key": _sim_hash(), "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+            "platform": platform.platform(), "sim_key": _sim_hash(), "code": _git_head(), "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
 
 
 def machine_line(m: dict | None = None) -> str:
@@ -167,7 +179,7 @@ def machine_line(m: dict | None = None) -> str:
     la = ", ".join(f"{x:.2f}" for x in m["load_avg"])
     return (f"{m['cpu']}, {m['cores']} cores, {m['mem_gb']:.0f} GB RAM, load average {la} (1/5/15 min) "
             f"at start; Python {m['python']}, Taichi {m['taichi']} (arch cpu), NumPy {m['numpy']}; {m['date_utc']}; "
-            f"recordings from simulator {m.get('sim_key', '?')}")
+            f"code {m.get('code', '?')}, recordings from simulator {m.get('sim_key', '?')}")
 
 
 def peak_rss_mb() -> float:

@@ -18,6 +18,7 @@ n_gated, nis, nis_dof, ...). NumPy/OpenCV only (the estimator never imports Taic
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -211,7 +212,7 @@ class LidarDepthLookup:
     """
 
     def __init__(self, camera: CameraModel, *, keep_scans: int = 10, cell_px: int = 8,
-                 max_spread_rel: float = 0.1, max_points: int = 400_000):
+                 max_spread_rel: float = 0.2, max_points: int = 400_000):
         self.camera = camera
         self.keep_scans = int(keep_scans)
         self.cell_px = int(cell_px)
@@ -315,6 +316,12 @@ class CameraUpdateHandler:
         f = self.cfg.filter
         res = iterated_update(fs, models, f.max_iterations, f.convergence_eps) if models else None
         if self.depth is not None:
+            if not tf.is_keyframe and len(self.depth) and self.vio.health.get("n_visible", 0) < self.vio.min_features:
+                # too few positioned landmarks (start, at rest, or after a camera blackout): register
+                # this frame as a keyframe so its features get the LiDAR depth now instead of waiting
+                # for parallax (triangulating later from poses the LiDAR cannot hold along its
+                # degenerate axis)
+                tf = dataclasses.replace(tf, is_keyframe=True)
             if tf.is_keyframe and len(self.depth):
                 self.depth.prepare(*camera_pose(fs.nav))   # the pose after_update registers the keyframe at
                 self.vio.depth_lookup = self.depth

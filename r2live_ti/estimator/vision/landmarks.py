@@ -20,7 +20,9 @@ landmark_max_depth_m) and each reprojection error is <= triangulation_max_reproj
 Depth prior: when the baseline is too short for triangulation and a `depth_lookup(ray_origin_G,
 ray_dir_G) -> depth | None` is given (the lead wires it to the LiDAR voxel map), the landmark is
 placed at depth `depth` (m along the unit ray) with covariance depth_prior_std_m^2 along the ray
-and (depth * sigma_px / f)^2 across it; a later triangulation replaces it.
+and (depth * sigma_px / f)^2 across it; a later triangulation replaces it unless
+camera.depth_prior_over_triangulation is set (then the landmark stays on the LiDAR depth and is
+re-placed at each keyframe that sees it).
 
 Memory is bounded: the window holds at most `window_keyframes` keyframes, landmarks not observed
 for landmark_max_unseen_frames frames are dropped, and at most max_landmarks are kept.
@@ -288,8 +290,11 @@ class LandmarkManager:
         stats = {"triangulated": 0, "refined": 0, "depth_prior": 0, "rejected": {}}
         if frame.is_keyframe and len(frame):
             self._push_keyframe(frame, fi, np.asarray(R_GC, np.float64), np.asarray(p_GC, np.float64))
+            lidar_first = bool(getattr(self.cfg, "depth_prior_over_triangulation", False))
+            if depth_lookup is not None and lidar_first:       # LiDAR depth first, triangulate the rest
+                stats["depth_prior"] = self._depth_priors(frame, depth_lookup)
             self._triangulate_keyframe(stats)
-            if depth_lookup is not None:
+            if depth_lookup is not None and not lidar_first:
                 stats["depth_prior"] = self._depth_priors(frame, depth_lookup)
         dropped = self._prune(fi)
         return LandmarkUpdate(fi, bool(frame.is_keyframe), stats["triangulated"], stats["refined"],
@@ -352,8 +357,13 @@ class LandmarkManager:
             ok_reproj = np.where(valid, err_px, 0.0).max(axis=1) <= c.triangulation_max_reproj_px
         ok_par = res.parallax_deg >= c.triangulation_min_parallax_deg
         rej = stats["rejected"]
+        keep_lidar = bool(getattr(c, "depth_prior_over_triangulation", False))
         for k, i in enumerate(cand):
             lm = self.landmarks[int(i)]
+            if keep_lidar and lm.status == "depth_prior":
+                # the LiDAR depth fixes the scale; triangulating from the filter's poses would inherit
+                # their scale drift (monocular scale is unobservable at constant velocity)
+                continue
             reason = ("solve" if not res.solved[k] else "parallax" if not ok_par[k] else
                       "depth" if not ok_depth[k] else "reprojection" if not ok_reproj[k] else None)
             if reason is None:
