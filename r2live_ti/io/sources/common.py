@@ -673,3 +673,18 @@ class ContainerSource:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({str(self.path)!r})"
+
+
+class ResyncMixin:
+    """Skipping damage in a record stream: the scanners (MCAP, ROS1 bag) supply `report`,
+    `_find_record(f, start) -> offset | None` (next plausible record) and `_cut_short(pos, why)`."""
+
+    def _resync(self, f, pos: int, why: str) -> int | None:
+        """Offset of the next readable record after damage at `pos`, or None (reported either way)."""
+        nxt = self._find_record(f, pos + 1)
+        if nxt is None:
+            self.report.error(f"damaged record at byte {pos} ({why}); nothing readable after it")
+            self._cut_short(pos, why)
+            return None
+        self.report.error(f"damaged record at byte {pos} ({why}); skipped {nxt - pos} bytes to byte {nxt}")
+        return nxt

@@ -45,7 +45,7 @@ from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, M
 from ...errors import DatasetError
 from . import base
 from .base import DamageReport
-from .common import (ContainerSource, RawMessage, TopicStats, fast_deserializer, merge_dicts, normalize_type,
+from .common import (ContainerSource, ResyncMixin, RawMessage, TopicStats, fast_deserializer, merge_dicts, normalize_type,
                      parse_calibration_values)
 
 log = logging.getLogger(__name__)
@@ -71,7 +71,7 @@ class _Msg:
     offset: int  # byte offset of the message record, or of its chunk
 
 
-class McapScanner:
+class McapScanner(ResyncMixin):
     """Sequential, damage-tolerant walk over the records of one MCAP file.
 
     `records()` yields `Schema`, `Channel`, `Metadata` and `_Msg` objects in file order (chunks
@@ -223,15 +223,6 @@ class McapScanner:
         if comp == "":
             used = consumed
         return pos + 9 + rec_start + used
-
-    def _resync(self, f, pos: int, why: str) -> int | None:
-        nxt = self._find_record(f, pos + 1)
-        if nxt is None:
-            self.report.error(f"damaged record at byte {pos} ({why}); nothing readable after it")
-            self._cut_short(pos, why)
-            return None
-        self.report.error(f"damaged record at byte {pos} ({why}); skipped {nxt - pos} bytes to byte {nxt}")
-        return nxt
 
     def _find_record(self, f, start: int) -> int | None:
         """First offset >= start where a plausible record begins (see `_plausible`)."""

@@ -34,7 +34,7 @@ import yaml
 from ...errors import DatasetError
 from . import base
 from .base import DamageReport
-from .common import (ContainerSource, RawMessage, TopicStats, fast_deserializer, merge_dicts, normalize_type,
+from .common import (ContainerSource, ResyncMixin, RawMessage, TopicStats, fast_deserializer, merge_dicts, normalize_type,
                      parse_value)
 
 log = logging.getLogger(__name__)
@@ -134,7 +134,7 @@ def _normalize_topic(name: str) -> str:
     return lead + "/".join(x for x in name.split("/") if x)
 
 
-class Ros1Scanner:
+class Ros1Scanner(ResyncMixin):
     """Damage-tolerant linear walk over a ROS1 bag v2.0 (see module docstring).
 
     `records()` yields `Ros1Connection` and `Ros1Message` objects in file order.
@@ -305,15 +305,6 @@ class Ros1Scanner:
             return self.size
         consumed, _err = yield from self._inner(raw, pos)
         return dpos + (consumed if comp == "none" else used)
-
-    def _resync(self, f, pos: int, why: str) -> int | None:
-        nxt = self._find_record(f, pos + 1)
-        if nxt is None:
-            self.report.error(f"damaged record at byte {pos} ({why}); nothing readable after it")
-            self._cut_short(pos, why)
-            return None
-        self.report.error(f"damaged record at byte {pos} ({why}); skipped {nxt - pos} bytes to byte {nxt}")
-        return nxt
 
     def _find_record(self, f, start: int) -> int | None:
         block = start
