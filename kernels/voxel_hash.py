@@ -73,16 +73,10 @@ def find_slot(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti.
 @ti.func
 def find_voxel(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti.i32) -> ti.i32:
     """Pool index of the live voxel (kx, ky, kz), or -1."""
-    s = hash_key(kx, ky, kz, tmask)
+    s = find_slot(tab, tmask, kx, ky, kz)
     found = -1
-    for _ in range(tmask + 1):
-        v = tab[s, 3]
-        if v == EMPTY:
-            break
-        if v >= 0 and tab[s, 0] == kx and tab[s, 1] == ky and tab[s, 2] == kz:
-            found = v
-            break
-        s = (s + 1) & tmask
+    if s >= 0:
+        found = tab[s, 3]
     return found
 
 
