@@ -31,10 +31,15 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=None, help="seconds of the building loop (default: all)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--dense-budget", type=int, default=None,
+                    help="map.dense_max_voxels_in_memory for this run (default: the config default)")
     ap.add_argument("--write", default=None, help="write the table into this markdown file")
     args = ap.parse_args()
 
     from r2live_ti import pipeline, runtime  # noqa: PLC0415
+    from r2live_ti.config import from_dict  # noqa: PLC0415
+
+    cfg = from_dict({"map": {"dense_max_voxels_in_memory": args.dense_budget}} if args.dense_budget else {})
 
     runtime.init("cpu")
     rec, _ = cached_recording("building", seed=args.seed, duration_s=args.duration, camera=False)
@@ -45,14 +50,15 @@ def main() -> int:
             samples.append((p.processed_s, rss_mb()))
 
     with tempfile.TemporaryDirectory() as tmp:
-        res = pipeline.run(rec, Path(tmp) / "out", None, use_camera=False, on_progress=on_progress)
+        res = pipeline.run(rec, Path(tmp) / "out", cfg, use_camera=False, on_progress=on_progress)
     samples.append((res.report["processed_s"], rss_mb()))
     rows = [[f"{t / 60:.1f}", f"{m:.0f}"] for t, m in samples if int(t) % 60 < 10 or t == samples[-1][0]]
     at2 = next((m for t, m in samples if t >= 120), None)
     end = samples[-1][1]
     growth = (end - at2) / at2 * 100 if at2 else float("nan")
     acc = res.report.get("accuracy", {})
-    text = (f"Recording: building loop, {res.report['processed_s']:.0f} s of data, LIO + dense map, "
+    budget = cfg.map.dense_max_voxels_in_memory
+    text = (f"Dense-map in-memory budget {budget} voxels. Recording: building loop, {res.report['processed_s']:.0f} s of data, LIO + dense map, "
             f"{res.report['counts']['frames']} frames; map: {res.report.get('map', {}).get('points')} dense points; "
             f"ATE RMSE {acc.get('ate_rmse_m', float('nan')):.3f} m.\n\n"
             + markdown_table(["data minute", "RSS MB"], rows)

@@ -165,7 +165,7 @@ class CameraConfig:
     landmark_max_unseen_frames: int = param(30, "frames", "landmarks not observed for this many frames are dropped", min=1)
     max_landmarks: int = param(3000, "landmarks", "landmark store capacity; the least recently seen are dropped beyond it", min=10)
     depth_prior_std_m: float = param(0.1, "m", "depth standard deviation of a landmark placed by the LiDAR-map depth prior", min=0.0)
-    depth_prior_over_triangulation: bool = param(True, "-", "a landmark placed on the LiDAR map keeps its LiDAR depth instead of being re-triangulated from the filter's poses (whose monocular scale drifts where the LiDAR is degenerate)")
+    depth_prior_over_triangulation: bool = param(True, "-", "a landmark placed on the LiDAR map (at the first keyframe with LiDAR depth for it) keeps that position instead of being re-placed or re-triangulated from the filter's poses (whose monocular scale drifts where the LiDAR is degenerate)")
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ is written out in the `finally` block, every file atomically.
 from __future__ import annotations
 
 import csv
+from array import array
 import io
 import json
 import logging
@@ -149,13 +150,37 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     return result
 
 
+class _PoseStore:
+    """Ground-truth poses kept compactly (int64 stamp + 7 floats) instead of as records."""
+
+    def __init__(self):
+        self._ns = array("q")
+        self._vals = array("d")
+
+    def __len__(self) -> int:
+        return len(self._ns)
+
+    def add(self, rec: PoseStamped) -> None:
+        self._ns.append(rec.stamp_ns)
+        self._vals.extend(rec.p_GI.tolist())
+        self._vals.extend(rec.quat_GI_xyzw.tolist())
+
+    def trajectory(self):
+        from .eval.trajectory import Trajectory  # noqa: PLC0415
+
+        ns = np.frombuffer(self._ns, dtype=np.int64).copy()
+        v = np.frombuffer(self._vals, dtype=np.float64).reshape(-1, 7)
+        traj = Trajectory(ns * 1e-9, v[:, :3], v[:, 3:], None, ns, {"format": "poses"})
+        return traj.sorted() if len(traj) and np.any(np.diff(ns) <= 0) else traj
+
+
 class _RunState:
     def __init__(self, src, est, cfg: Config, use_camera: bool):
         self.src, self.est, self.cfg, self.use_camera = src, est, cfg, use_camera
         self.t0_ns: int | None = None
         self.collector: _Collector | None = None
         self.dense = None
-        self.gt: list[PoseStamped] = []
+        self.gt = _PoseStore()  # ground truth, 8 floats a pose (a long run has ~10^5 of them)
         self.counts = {"imu": 0, "lidar": 0, "camera": 0, "ground_truth": 0}
         self.errors: list[str] = []
         self.wall_s = 0.0
@@ -200,7 +225,7 @@ class _RunState:
             self.est.feed_image(rec)
         elif isinstance(rec, PoseStamped):
             self.counts["ground_truth"] += 1
-            self.gt.append(rec)
+            self.gt.add(rec)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -254,10 +279,8 @@ def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, 
         files[fmt] = str(out / name)
     _write_csv(out / "timings.csv", col.timings)
     _write_csv(out / "health.csv", col.health)
-    if st.gt:
-        from .eval.trajectory import trajectory_from_poses  # noqa: PLC0415
-
-        write_tum(trajectory_from_poses(st.gt), out / "gt_trajectory.tum")
+    if len(st.gt):
+        write_tum(st.gt.trajectory(), out / "gt_trajectory.tum")
         files["ground_truth"] = str(out / "gt_trajectory.tum")
     report = _report(st, col, traj, cfg, dataset, interrupted)
     if st.dense is not None:
@@ -287,19 +310,18 @@ def _report(st: _RunState, col: _Collector, traj, cfg: Config, dataset, interrup
     }
     if hasattr(st.est, "summary"):
         report["estimator"] = st.est.summary()
-    if st.gt and len(traj.stamps_s) >= 3:
-        report["accuracy"] = _accuracy(traj, st.gt)
+    if len(st.gt) and len(traj.stamps_s) >= 3:
+        report["accuracy"] = _accuracy(traj, st.gt.trajectory())
     return report
 
 
-def _accuracy(traj, gt: list[PoseStamped]) -> dict:
+def _accuracy(traj, gt_traj) -> dict:
     from .eval import evaluate  # noqa: PLC0415
-    from .eval.trajectory import trajectory_from_poses  # noqa: PLC0415
 
     from .eval.api import to_json_dict  # noqa: PLC0415
 
     try:
-        return to_json_dict(evaluate(traj, trajectory_from_poses(gt), align="se3"))
+        return to_json_dict(evaluate(traj, gt_traj, align="se3"))
     except (R2liveError, ValueError) as exc:
         return {"error": str(exc)}
 

@@ -21,8 +21,9 @@ Depth prior: when the baseline is too short for triangulation and a `depth_looku
 ray_dir_G) -> depth | None` is given (the lead wires it to the LiDAR voxel map), the landmark is
 placed at depth `depth` (m along the unit ray) with covariance depth_prior_std_m^2 along the ray
 and (depth * sigma_px / f)^2 across it; a later triangulation replaces it unless
-camera.depth_prior_over_triangulation is set (then the landmark stays on the LiDAR depth and is
-re-placed at each keyframe that sees it).
+camera.depth_prior_over_triangulation is set (then the landmark is placed once, at the first
+keyframe whose LiDAR depth covers it, and stays there: a fixed anchor in G like the LiDAR map,
+where re-placing it at every keyframe's pose would let the pose drift through it).
 
 Memory is bounded: the window holds at most `window_keyframes` keyframes, landmarks not observed
 for landmark_max_unseen_frames frames are dropped, and at most max_landmarks are kept.
@@ -383,9 +384,10 @@ class LandmarkManager:
         kf = self.window[-1]
         n = 0
         sigma_n = self.cfg.pixel_noise_px / self.camera.focal_px
+        movable = ("pending",) if getattr(self.cfg, "depth_prior_over_triangulation", False) else ("pending", "depth_prior")
         for k, i in enumerate(frame.ids):
             lm = self.landmarks[int(i)]
-            if lm.status not in ("pending", "depth_prior"):
+            if lm.status not in movable:
                 continue
             ray_C = np.array([frame.xy[k, 0], frame.xy[k, 1], 1.0])
             u = kf.R_GC @ (ray_C / np.linalg.norm(ray_C))
