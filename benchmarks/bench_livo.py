@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -71,6 +72,7 @@ def run_case(path: Path, use_camera: bool) -> dict:
     with open(out / "timings.csv") as fh:
         timings = [r for r in csv.DictReader(fh) if r.get("kind") == "camera"]
     diverged = sum(1 for h in health if h.get("diverged") not in (None, "", "0"))
+    shutil.rmtree(out, ignore_errors=True)
     return {"ate_rmse_m": acc.get("ate_rmse_m"), "ate_max_m": acc.get("ate_max_m"),
             "rot_rmse_deg": acc.get("ate_rot_rmse_deg"), "frames": res.report["counts"]["frames"],
             "diverged": diverged, "wall_s": wall, "camera_timings": timings,

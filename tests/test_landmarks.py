@@ -180,7 +180,9 @@ def test_parallax_check_and_lidar_depth_prior_on_a_plane():
         s = (8.0 - o[0]) / u[0]
         return s if s > 0 else None
 
-    cfg = CameraConfig(depth_prior_std_m=0.05, pixel_noise_px=1.0)
+    # re-placed at every keyframe (depth_prior_over_triangulation=False), so the covariance is
+    # along the ray of the last keyframe; the keep-once default is tested in test_livo_scenario.py
+    cfg = CameraConfig(depth_prior_std_m=0.05, pixel_noise_px=1.0, depth_prior_over_triangulation=False)
     mgr, out = _run_manager(rng, P, poses, cfg=cfg, depth_lookup=plane_depth)
     ids, pos, cov = mgr.positions()
     assert len(ids) >= 80 and calls

@@ -96,7 +96,7 @@ def test_tunnel_livo_holds_the_axis(tunnel):
     assert livo["counts"]["frames"] > 2 * lio["counts"]["frames"]  # camera frames were processed
     cam = [h for h in livo["health"] if h["kind"] == "camera"]
     assert sum(float(h["depth_prior"] or 0) for h in cam) > 100  # landmarks on the LiDAR depth
-    assert livo["acc"]["ate_rmse_m"] < 0.30
+    assert livo["acc"]["ate_rmse_m"] < 0.30  # measured 0.136 m (LIO 17.3 m) on seed 1, 20 s
     assert livo["acc"]["ate_rmse_m"] < 0.2 * lio["acc"]["ate_rmse_m"]
     assert not _diverged(livo)
 
@@ -123,14 +123,14 @@ def test_lidar_blockage_no_divergence(demo_clean, demo_lidarblock):
     assert 2.8 < np.diff(lid_t).max() < 3.4  # the 3 s LiDAR gap, bridged by IMU + camera
     cam_t = np.array([float(h["stamp_s"]) for h in blocked["health"] if h["kind"] == "camera"])
     assert np.sum((cam_t > 6.2) & (cam_t < 8.8)) > 40       # camera frames keep coming through the gap
-    assert clean["acc"]["ate_rmse_m"] < 0.03                # measured 0.015 m (seed 3, 14 s)
-    assert blocked["acc"]["ate_rmse_m"] < 0.08              # measured 0.047 m
+    assert clean["acc"]["ate_rmse_m"] < 0.02                # measured 0.0086 m (seed 3, 14 s; LIO 0.023)
+    assert blocked["acc"]["ate_rmse_m"] < 0.04              # measured 0.019 m
 
 
 @slow
-@pytest.mark.xfail(strict=True, reason="issue 5 target not met: with the LiDAR blocked 3 s the LIVO ATE is "
-                   "~3x the clean run (0.047 vs 0.015 m); the camera does not hold the gravity tilt that "
-                   "IMU-only propagation lets in (rot rmse 0.72 vs 0.36 deg)")
+@pytest.mark.xfail(strict=True, reason="issue 5 target narrowly missed: with the LiDAR blocked 3 s the LIVO ATE "
+                   "is 2.2x the clean run (0.019 vs 0.0086 m, seed 3); the camera bounds the IMU-only drift "
+                   "but not fully (rot rmse 0.47 vs 0.39 deg)")
 def test_lidar_blockage_within_twice_clean(demo_clean, demo_lidarblock):
     assert demo_lidarblock["acc"]["ate_rmse_m"] <= 2.0 * demo_clean["acc"]["ate_rmse_m"]
 
