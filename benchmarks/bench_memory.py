@@ -54,15 +54,15 @@ def main() -> int:
     samples.append((res.report["processed_s"], rss_mb()))
     rows = [[f"{t / 60:.1f}", f"{m:.0f}"] for t, m in samples if int(t) % 60 < 10 or t == samples[-1][0]]
     at2 = next((m for t, m in samples if t >= 120), None)
-    end = samples[-1][1]
-    growth = (end - at2) / at2 * 100 if at2 else float("nan")
+    peak_after = max((m for t, m in samples[:-1] if t >= 120), default=None)  # during the run, not after export
+    growth = (peak_after - at2) / at2 * 100 if at2 and peak_after else float("nan")
     acc = res.report.get("accuracy", {})
     budget = cfg.map.dense_max_voxels_in_memory
     text = (f"Dense-map in-memory budget {budget} voxels. Recording: building loop, {res.report['processed_s']:.0f} s of data, LIO + dense map, "
             f"{res.report['counts']['frames']} frames; map: {res.report.get('map', {}).get('points')} dense points; "
             f"ATE RMSE {acc.get('ate_rmse_m', float('nan')):.3f} m.\n\n"
             + markdown_table(["data minute", "RSS MB"], rows)
-            + f"\n\nRSS growth from minute 2 to the end: {growth:+.1f} %  (machine: {machine_line()})\n")
+            + f"\n\nRSS growth from minute 2 to the highest sample after it (before the final export): {growth:+.1f} %; after the export {samples[-1][1]:.0f} MB  (machine: {machine_line()})\n")
     print(text)
     if args.write:
         write_doc_section(args.write, "memory", "## Memory of a long run\n\n" + text)

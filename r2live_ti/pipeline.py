@@ -55,38 +55,74 @@ class RunResult:
     files: dict = field(default_factory=dict)
 
 
-class _Collector:
-    """Subscribes to estimator events and keeps what the results folder needs."""
+class _RowSpool:
+    """Per-frame rows (dicts of numbers) spooled to a JSON-lines file, so a long run's timings and
+    health cost no memory; read back once when the results are written."""
 
-    def __init__(self, t0_ns: int, dense=None):
+    def __init__(self, path: Path | None):
+        self.path = path
+        self._f = open(path, "w") if path is not None else None  # noqa: SIM115 - closed in rows()
+        self._mem: list[dict] = []
+        self.count = 0
+        self.last: dict = {}
+
+    def append(self, row: dict) -> None:
+        self.count += 1
+        self.last = row
+        if self._f is None:
+            self._mem.append(row)
+        else:
+            self._f.write(json.dumps(row) + "\n")
+
+    def rows(self) -> list[dict]:
+        if self._f is None:
+            return list(self._mem)
+        self._f.close()
+        with open(self.path) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+        self.path.unlink(missing_ok=True)
+        return rows
+
+
+class _Collector:
+    """Subscribes to estimator events and keeps what the results folder needs: poses compactly,
+    per-frame timings and health spooled to disk, map points handed to the dense map."""
+
+    def __init__(self, t0_ns: int, dense=None, spool_dir: Path | None = None):
         self.t0_ns = t0_ns
         self.dense = dense  # DenseMap or None
-        self.stamps_s: list[float] = []
-        self.stamps_ns: list[int] = []
-        self.p_GI: list[np.ndarray] = []
-        self.R_GI: list[np.ndarray] = []
-        self.cov_pose: list[np.ndarray | None] = []
-        self.timings: list[dict] = []
-        self.health: list[dict] = []
+        self.stamps_ns = array("q")
+        self._poses = array("d")  # p_GI (3) + R_GI row-major (9) per frame
+        self.timings = _RowSpool(spool_dir / ".timings.jsonl" if spool_dir else None)
+        self.health = _RowSpool(spool_dir / ".health.jsonl" if spool_dir else None)
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    @property
+    def p_GI(self) -> np.ndarray:
+        return np.frombuffer(self._poses, np.float64).reshape(-1, 12)[:, :3]
+
+    @property
+    def R_GI(self) -> np.ndarray:
+        return np.frombuffer(self._poses, np.float64).reshape(-1, 12)[:, 3:].reshape(-1, 3, 3)
 
     def __call__(self, event) -> None:
         name = type(event).__name__
-        if name == "MapUpdated" and self.dense is not None and self.p_GI:
+        if name == "MapUpdated" and self.dense is not None and len(self):
             self.dense.add(np.asarray(event.points_G, np.float32), getattr(event, "rgb", None),
-                           getattr(event, "intensity", None), sensor_p_G=self.p_GI[-1],
+                           getattr(event, "intensity", None), sensor_p_G=np.array(self._poses[-12:-9]),
                            rgb_mask=getattr(event, "rgb_mask", None))
             return
         if name != "FrameProcessed":
             return
-        self.stamps_s.append(float(event.stamp_s))
         self.stamps_ns.append(int(event.stamp_ns))
-        self.p_GI.append(np.asarray(event.p_GI, float).copy())
-        self.R_GI.append(np.asarray(event.R_GI, float).copy())
-        self.cov_pose.append(getattr(event, "cov_pose", None))
-        self.timings.append({"stamp_s": float(event.stamp_s), "kind": getattr(event, "kind", "lidar"),
+        self._poses.extend(np.asarray(event.p_GI, float).tolist())
+        self._poses.extend(np.asarray(event.R_GI, float).ravel().tolist())
+        kind = getattr(event, "kind", "lidar")
+        self.timings.append({"stamp_s": float(event.stamp_s), "kind": kind,
                              **{k: float(v) for k, v in (event.timings or {}).items()}})
-        self.health.append({"stamp_s": float(event.stamp_s), "kind": getattr(event, "kind", "lidar"),
-                            **_flat_health(event.health or {})})
+        self.health.append({"stamp_s": float(event.stamp_s), "kind": kind, **_flat_health(event.health or {})})
 
 
 def _flat_health(h: dict) -> dict:
@@ -138,6 +174,7 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     est = Estimator(cfg, calib, lidar_map, camera=use_camera)
     stop = stop or threading.Event()
     state = _RunState(src, est, cfg, use_camera=use_camera and cfg.camera.enabled)
+    state.spool_dir = out
     if cfg.output.write_map:
         from .map.dense_map import DenseMap  # noqa: PLC0415
 
@@ -179,6 +216,7 @@ class _RunState:
         self.src, self.est, self.cfg, self.use_camera = src, est, cfg, use_camera
         self.t0_ns: int | None = None
         self.collector: _Collector | None = None
+        self.spool_dir: Path | None = None
         self.dense = None
         self.gt = _PoseStore()  # ground truth, 8 floats a pose (a long run has ~10^5 of them)
         self.counts = {"imu": 0, "lidar": 0, "camera": 0, "ground_truth": 0}
@@ -194,7 +232,7 @@ class _RunState:
                 break
             if self.t0_ns is None:
                 self.t0_ns = rec.stamp_ns
-                self.collector = _Collector(self.t0_ns, self.dense)
+                self.collector = _Collector(self.t0_ns, self.dense, self.spool_dir)
                 for cb in (self.collector, *subscribers):
                     self.est.subscribe(cb)
             t_s = (rec.stamp_ns - self.t0_ns) * 1e-9
@@ -207,8 +245,7 @@ class _RunState:
             now = time.perf_counter()
             if on_progress is not None and now - last_cb > 0.25:
                 last_cb = now
-                on_progress(Progress(t_s, None, now - t_wall0, len(self.collector.stamps_s),
-                                     self.collector.health[-1] if self.collector.health else {}))
+                on_progress(Progress(t_s, None, now - t_wall0, len(self.collector), self.collector.health.last))
         if not stop.is_set() and hasattr(self.est, "finish"):
             self.est.finish()  # scans still waiting for IMU at the end of the data
         self.wall_s = time.perf_counter() - t_wall0
@@ -266,10 +303,10 @@ def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, 
     from .geometry import rot_to_quat_xyzw  # noqa: PLC0415
 
     col = st.collector or _Collector(0)
-    stamps_ns = np.array(col.stamps_ns, np.int64)
-    quats = np.array([rot_to_quat_xyzw(R) for R in col.R_GI]).reshape(-1, 4)
-    traj = Trajectory(stamps_s=stamps_ns * 1e-9, p=np.array(col.p_GI, float).reshape(-1, 3), quat_xyzw=quats,
-                      stamps_ns=stamps_ns)
+    stamps_ns = np.frombuffer(col.stamps_ns, np.int64).copy()
+    quats = rot_to_quat_xyzw(col.R_GI).reshape(-1, 4) if len(col) else np.zeros((0, 4))
+    traj = Trajectory(stamps_s=stamps_ns * 1e-9, p=col.p_GI.copy(), quat_xyzw=quats, stamps_ns=stamps_ns)
+    timings, health = col.timings.rows(), col.health.rows()
     files = {}
     writers = {"tum": (write_tum, "trajectory.tum"), "kitti": (write_kitti, "trajectory.kitti"),
                "euroc": (write_euroc_csv, "trajectory.euroc.csv")}
@@ -277,12 +314,12 @@ def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, 
         fn, name = writers[fmt]
         fn(traj, out / name)
         files[fmt] = str(out / name)
-    _write_csv(out / "timings.csv", col.timings)
-    _write_csv(out / "health.csv", col.health)
+    _write_csv(out / "timings.csv", timings)
+    _write_csv(out / "health.csv", health)
     if len(st.gt):
         write_tum(st.gt.trajectory(), out / "gt_trajectory.tum")
         files["ground_truth"] = str(out / "gt_trajectory.tum")
-    report = _report(st, col, traj, cfg, dataset, interrupted)
+    report = _report(st, len(col), timings, traj, cfg, dataset, interrupted)
     if st.dense is not None:
         report["map"] = st.dense.finalize(out / "map.ply")
         files["map"] = str(out / "map.ply")
@@ -295,15 +332,15 @@ def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, 
     return RunResult(out_dir=out, report=report, interrupted=interrupted, files=files)
 
 
-def _report(st: _RunState, col: _Collector, traj, cfg: Config, dataset, interrupted: bool) -> dict:
+def _report(st: _RunState, n_frames: int, timings: list[dict], traj, cfg: Config, dataset, interrupted: bool) -> dict:
     report = {
         "dataset": str(dataset),
         "interrupted": bool(interrupted),
-        "counts": {**st.counts, "frames": len(col.stamps_s)},
+        "counts": {**st.counts, "frames": n_frames},
         "processed_s": st.last_stamp_s,
         "wall_s": st.wall_s,
         "realtime_factor": st.last_stamp_s / st.wall_s if st.wall_s > 0 else None,
-        "timing": _stage_stats(col.timings),
+        "timing": _stage_stats(timings),
         "source_damage": st.src.report.as_dict(),
         "warnings": list(st.src.report.warnings),
         "error_state": cfg.filter.error_state,
