@@ -266,3 +266,13 @@ def test_camera_handler_seam_processes_images_in_time_order():
     for r in allrecs:
         {ImuSample: est2.feed_imu, LidarScan: est2.feed_lidar, CameraFrame: est2.feed_image}[type(r)](r)
     assert est2.counters.images_late > 30
+
+
+def test_unimplemented_error_state_is_a_clear_config_error():
+    from r2live_ti.config import from_dict
+    from r2live_ti.errors import ConfigError
+    from r2live_ti.estimator import Estimator
+
+    cfg = from_dict({"filter": {"error_state": "right_invariant"}})
+    with pytest.raises(ConfigError, match="right_invariant.*not implemented"):
+        Estimator(cfg, {}, lidar_map=None)

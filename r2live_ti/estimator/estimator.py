@@ -41,7 +41,7 @@ from typing import Callable
 import numpy as np
 
 from ..config import Config, ImuConfig
-from ..errors import CalibrationError, EstimatorError
+from ..errors import CalibrationError, ConfigError, EstimatorError
 from ..types import CameraFrame, ImuSample, LidarScan
 from .deskew import (cap_indices, deskew_points, transform_points, voxel_downsample_indices,
                      voxel_first_indices)
@@ -143,6 +143,9 @@ class Estimator:
                  camera: bool = True):
         """`camera`: fuse images (Section IV-H) when the calibration has a "camera" entry and
         camera.enabled is set; False gives LiDAR-inertial odometry only."""
+        if config.filter.error_state != "so3":
+            raise ConfigError(f"filter.error_state {config.filter.error_state!r} (the DRI right-invariant SE_2(3) "
+                              "formulation) is not implemented yet; use 'so3'")
         self.cfg = config
         self.map = lidar_map
         calib = dict(calibration or {})
