@@ -114,7 +114,7 @@ class MapConfig:
 
 @dataclass(frozen=True)
 class FilterConfig:
-    error_state: str = param("so3", "-", "error-state formulation: so3 (R2LIVE) or right_invariant (DRI SE_2(3))",
+    error_state: str = param("so3", "-", "error-state formulation: so3 (R2LIVE); right_invariant (DRI SE_2(3)) is reserved and not implemented yet",
                              choices=("so3", "right_invariant"))
     max_iterations: int = param(4, "-", "max ESIKF iterations per update", min=1, max=50)
     convergence_eps: float = param(1e-3, "-", "stop iterating when every |dx| entry is below this (rad or m)", min=0.0)
