@@ -176,9 +176,16 @@ def timing_picture(timings: dict[str, np.ndarray]) -> np.ndarray | None:
                         "Per-frame time by stage (box 25-75 %, whiskers 5-95 %, bar median, dot max)", "milliseconds")
 
 
+# LiDAR-frame readouts first (inliers, information, NIS per dof), then the camera's (tracked/used features)
+_HEALTH_FIRST = ("n_inliers", "info_min_eig", "nis_per_dof", "degenerate", "iterations", "n_used", "n_tracked",
+                 "n_landmarks")
+
+
 def health_picture(health: dict[str, np.ndarray]) -> np.ndarray | None:
     t = health.get("stamp_s")
-    cols = [k for k in health if k != "stamp_s"][:_MAX_HEALTH_PANELS]
+    present = [k for k in health if k not in ("stamp_s", "kind")]
+    cols = ([k for k in _HEALTH_FIRST if k in present] + [k for k in present if k not in _HEALTH_FIRST])
+    cols = cols[:_MAX_HEALTH_PANELS]
     if t is None or not cols:
         return None
     panels = []
