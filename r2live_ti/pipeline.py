@@ -341,6 +341,8 @@ def _report(st: _RunState, n_frames: int, timings: list[dict], traj, cfg: Config
         "wall_s": st.wall_s,
         "realtime_factor": st.last_stamp_s / st.wall_s if st.wall_s > 0 else None,
         "timing": _stage_stats(timings),
+        "timing_by_kind": {kind: _stage_stats([r for r in timings if r.get("kind") == kind])
+                           for kind in sorted({r.get("kind", "lidar") for r in timings})},
         "source_damage": st.src.report.as_dict(),
         "warnings": list(st.src.report.warnings),
         "error_state": cfg.filter.error_state,

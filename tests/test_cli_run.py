@@ -85,6 +85,9 @@ def test_livo_run_fuses_images_and_colours_the_map(demo_recording, tmp_path):
     used = [int(r["n_used"]) for r in cam if r.get("n_used")]
     assert len(used) > 50 and np.median(used) >= 20  # reprojection updates really ran
     assert rep["accuracy"]["ate_rmse_m"] < 0.10
+    by_kind = rep["timing_by_kind"]
+    assert by_kind["camera"]["track"]["count"] == len(cam) and "update" in by_kind["lidar"]
+    assert by_kind["camera"]["total"]["count"] + by_kind["lidar"]["total"]["count"] == rep["counts"]["frames"]
     cloud = read_ply(out / "map.ply")
     assert cloud.xyz.shape[0] == rep["map"]["points"] > 1000
     # camera colours, not the height ramp: many distinct colours and grey-ish textured walls

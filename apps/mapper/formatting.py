@@ -81,13 +81,15 @@ def format_eval(result: dict) -> str:
 
 def format_run_summary(result) -> str:
     rep = result.report
-    rows = [[stage, s["count"], s["median_ms"], s["p95_ms"], s["max_ms"]] for stage, s in rep.get("timing", {}).items()]
+    by_kind = rep.get("timing_by_kind") or {"all": rep.get("timing", {})}
+    rows = [[kind, stage, s["count"], s["median_ms"], s["p95_ms"], s["max_ms"]]
+            for kind, stages in by_kind.items() for stage, s in stages.items()]
     c = rep.get("counts", {})
     head = (f"processed {rep.get('processed_s', 0):.1f} s of recording in {rep.get('wall_s', 0):.1f} s "
             f"(real-time factor {rep.get('realtime_factor') or 0:.2f}); {c.get('frames', 0)} frames, "
             f"{c.get('lidar', 0)} scans, {c.get('camera', 0)} images, {c.get('imu', 0)} IMU samples")
     lines = [head + (" [interrupted]" if rep.get("interrupted") else ""),
-             table(["stage", "count", "median_ms", "p95_ms", "max_ms"], rows, "lrrrr")]
+             table(["frame", "stage", "count", "median_ms", "p95_ms", "max_ms"], rows, "llrrrr")]
     acc = rep.get("accuracy")
     if acc and "ate_rmse_m" in acc:
         lines.append(f"ATE RMSE {acc['ate_rmse_m']:.3f} m (SE3 aligned, {acc.get('matched')} poses)")
