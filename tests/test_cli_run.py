@@ -92,4 +92,6 @@ def test_livo_run_fuses_images_and_colours_the_map(demo_recording, tmp_path):
     assert cloud.xyz.shape[0] == rep["map"]["points"] > 1000
     # camera colours, not the height ramp: many distinct colours and grey-ish textured walls
     assert np.unique(cloud.rgb, axis=0).shape[0] > 1000
+    # LiDAR intensity travels with the map points (the simulator's returns are 0..255)
+    assert np.median(cloud.intensity) > 1.0 and cloud.intensity.max() <= 255.0
     assert (out / "report.html").stat().st_size > 10_000

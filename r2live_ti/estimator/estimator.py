@@ -86,6 +86,7 @@ class MapUpdated:
     points_G: np.ndarray  # (N, 3) float32, the points just inserted
     rgb: np.ndarray | None = None  # (N, 3) uint8 colours from the last camera image
     rgb_mask: np.ndarray | None = None  # (N,) bool: which points the camera saw (valid rgb)
+    intensity: np.ndarray | None = None  # (N,) float32 LiDAR intensity of the points
 
 
 def _rigid(T, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -171,6 +172,7 @@ class Estimator:
         self._last_imu_ns: int | None = None
         self._prop_ms = 0.0
         self._gap_since_frame = False
+        self._map_intensity: np.ndarray | None = None
         if camera and config.camera.enabled and "camera" in calib:
             self._enable_camera(calib)
 
@@ -425,6 +427,7 @@ class Estimator:
         fine = lc.map_insert_voxel_m if 0.0 < lc.map_insert_voxel_m < lc.downsample_voxel_m else lc.downsample_voxel_m
         keep = voxel_downsample_indices(p_L, fine)
         p_L, dt = p_L[keep], dt[keep]
+        self._map_intensity = scan.intensity[::lc.point_stride][ok][keep]  # goes with the map points
         upd = np.arange(keep.size) if fine == lc.downsample_voxel_m else voxel_first_indices(p_L, lc.downsample_voxel_m)
         p_I = transform_points(self.R_IL, self.p_IL, p_L)
         return p_I, self._t(scan.stamp_ns) + dt.astype(np.float64), upd
@@ -497,7 +500,7 @@ class Estimator:
         if n_ins:
             coloured = self._camera.colour(pts_G) if hasattr(self._camera, "colour") else None
             rgb, mask = coloured if coloured is not None else (None, None)
-            self._emit(MapUpdated(t_end, pts_G, rgb, mask))
+            self._emit(MapUpdated(t_end, pts_G, rgb, mask, self._map_intensity))
 
     def _finish_frame(self, scan: LidarScan, t_end: float, tm: dict, health: dict) -> None:
         ch = self.fs.check()
