@@ -37,7 +37,7 @@ def run_estimator(path: Path, cfg, lidar_map) -> tuple[list, list]:
     from r2live_ti.estimator import Estimator  # noqa: PLC0415
     from r2live_ti.io.sources import open_source  # noqa: PLC0415
     from r2live_ti.pipeline import resolve_calibration  # noqa: PLC0415
-    from r2live_ti.types import ImuSample, LidarScan, PoseStamped  # noqa: PLC0415
+    from r2live_ti.types import PoseStamped  # noqa: PLC0415
 
     src = open_source(path, io_config=cfg.io, roles=("imu", "lidar", "ground_truth"))
     lidar_map.clear()
@@ -46,11 +46,7 @@ def run_estimator(path: Path, cfg, lidar_map) -> tuple[list, list]:
     est.subscribe(lambda ev: frames.append(ev) if type(ev).__name__ == "FrameProcessed" else None)
     try:
         for rec in src:
-            if isinstance(rec, ImuSample):
-                est.feed_imu(rec)
-            elif isinstance(rec, LidarScan):
-                est.feed_lidar(rec)
-            elif isinstance(rec, PoseStamped):
+            if not est.feed(rec) and isinstance(rec, PoseStamped):
                 gt.append(rec)
         est.finish()
     finally:

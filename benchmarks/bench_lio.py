@@ -51,7 +51,7 @@ def main() -> None:
     from r2live_ti.geometry import rot_to_quat_xyzw
     from r2live_ti.io.sources import open_source
     from r2live_ti.map import VoxelMap
-    from r2live_ti.types import ImuSample, LidarScan, PoseStamped
+    from r2live_ti.types import PoseStamped
 
     path = args.mcap
     if path is None:
@@ -68,11 +68,7 @@ def main() -> None:
     est.subscribe(lambda e: frames.append(e) if isinstance(e, FrameProcessed) else None)
     t0 = time.perf_counter()
     for rec in src:
-        if isinstance(rec, ImuSample):
-            est.feed_imu(rec)
-        elif isinstance(rec, LidarScan):
-            est.feed_lidar(rec)
-        elif isinstance(rec, PoseStamped):
+        if not est.feed(rec) and isinstance(rec, PoseStamped):
             gt.append(rec)
     est.finish()
     wall = time.perf_counter() - t0

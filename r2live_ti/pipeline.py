@@ -11,13 +11,13 @@ is written out in the `finally` block, every file atomically.
 from __future__ import annotations
 
 import csv
-from array import array
 import io
 import json
 import logging
 import os
 import threading
 import time
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -187,6 +187,9 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     return result
 
 
+_ROLE_OF = {ImuSample: "imu", LidarScan: "lidar", CameraFrame: "camera"}
+
+
 class _PoseStore:
     """Ground-truth poses kept compactly (int64 stamp + 7 floats) instead of as records."""
 
@@ -251,18 +254,14 @@ class _RunState:
         self.wall_s = time.perf_counter() - t_wall0
 
     def _feed(self, rec) -> None:
-        if isinstance(rec, ImuSample):
-            self.counts["imu"] += 1
-            self.est.feed_imu(rec)
-        elif isinstance(rec, LidarScan):
-            self.counts["lidar"] += 1
-            self.est.feed_lidar(rec)
-        elif isinstance(rec, CameraFrame) and self.use_camera and hasattr(self.est, "feed_image"):
-            self.counts["camera"] += 1
-            self.est.feed_image(rec)
-        elif isinstance(rec, PoseStamped):
+        if isinstance(rec, PoseStamped):
             self.counts["ground_truth"] += 1
             self.gt.add(rec)
+            return
+        if isinstance(rec, CameraFrame) and not self.use_camera:
+            return
+        if self.est.feed(rec):
+            self.counts[_ROLE_OF[type(rec)]] += 1
 
 
 # ----------------------------------------------------------------------------------------------

@@ -276,3 +276,18 @@ def test_unimplemented_error_state_is_a_clear_config_error():
     cfg = from_dict({"filter": {"error_state": "right_invariant"}})
     with pytest.raises(ConfigError, match="right_invariant.*not implemented"):
         Estimator(cfg, {}, lidar_map=None)
+
+
+def test_feed_dispatches_by_record_type_and_declines_ground_truth():
+    from r2live_ti.config import Config
+    from r2live_ti.estimator import Estimator
+    from r2live_ti.types import CameraFrame, ImuSample, PoseStamped
+
+    est = Estimator(Config(), {}, lidar_map=None)
+    seen = []
+    est.feed_imu = lambda r: seen.append(("imu", r.stamp_ns))
+    est.feed_image = lambda r: seen.append(("image", r.stamp_ns))
+    assert est.feed(ImuSample(5, np.zeros(3), np.array([0, 0, 9.81])))
+    assert est.feed(CameraFrame(7, np.zeros((4, 4), np.uint8)))
+    assert not est.feed(PoseStamped(9, np.zeros(3), np.array([0, 0, 0, 1.0])))
+    assert seen == [("imu", 5), ("image", 7)]

@@ -12,7 +12,7 @@ from r2live_ti.eval.trajectory import Trajectory, trajectory_from_poses
 from r2live_ti.geometry import rot_to_quat_xyzw
 from r2live_ti.io.sources import open_source
 from r2live_ti.map import VoxelMap
-from r2live_ti.types import ImuSample, LidarScan, PoseStamped
+from r2live_ti.types import PoseStamped
 
 pytestmark = pytest.mark.slow
 
@@ -24,11 +24,7 @@ def run_lio(path, cfg: Config | None = None):
     frames, gt = [], []
     est.subscribe(lambda e: frames.append(e) if isinstance(e, FrameProcessed) else None)
     for rec in src:
-        if isinstance(rec, ImuSample):
-            est.feed_imu(rec)
-        elif isinstance(rec, LidarScan):
-            est.feed_lidar(rec)
-        elif isinstance(rec, PoseStamped):
+        if not est.feed(rec) and isinstance(rec, PoseStamped):
             gt.append(rec)
     est.finish()
     src.close()

@@ -2,7 +2,7 @@
 
     est = Estimator(config, calibration, lidar_map)      # lidar_map: r2live_ti.map.VoxelMap
     est.subscribe(callback)                              # FrameProcessed, MapUpdated, Initialized
-    for rec in source: est.feed_imu(rec) / est.feed_lidar(rec) / est.feed_image(rec)
+    for rec in source: est.feed(rec)   # or feed_imu / feed_lidar / feed_image by type
     est.finish()
 
 Ordering contract: feed records in stamp order (sources do). A LiDAR scan is stamped at the
@@ -200,6 +200,19 @@ class Estimator:
     def pose_covariance(self) -> np.ndarray | None:
         """6x6 covariance of [dr_GI, dp_GI] (rad, m; right perturbation) for NEES."""
         return None if self.fs is None else self.fs.marginal(POSE_NAMES)
+
+    def feed(self, record) -> bool:
+        """Dispatch one record by type to feed_imu / feed_lidar / feed_image. Other records (e.g.
+        ground-truth poses) are not the estimator's: returns False for them, True otherwise."""
+        if isinstance(record, ImuSample):
+            self.feed_imu(record)
+        elif isinstance(record, LidarScan):
+            self.feed_lidar(record)
+        elif isinstance(record, CameraFrame):
+            self.feed_image(record)
+        else:
+            return False
+        return True
 
     def feed_imu(self, s: ImuSample) -> None:
         """One IMU sample (rad/s, m/s^2, IMU frame). Out-of-order samples are skipped and counted.
