@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import DatasetError
-from .ply import PointCloud, check_points
+from .ply import PointCloud, StreamingPointWriter
 
 RECORD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4"), ("intensity", "<f4")])
 _HEADER_RESERVED = 384
@@ -60,59 +60,21 @@ def _header_text(count: int, reserved: int) -> bytes:
     return head + _PAD_OPEN + b" " * pad + _PAD_CLOSE + _TAIL
 
 
-class PcdWriter:
-    """Streaming binary PCD writer (context manager; an exception removes the partial file).
+class PcdWriter(StreamingPointWriter):
+    """Streaming binary PCD v0.7 writer (x y z rgb(packed) intensity); see StreamingPointWriter.
 
     Missing colours are written as mid-grey (128, 128, 128), missing intensity as 0.
     """
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        self.count = 0
-        self._tmp = self.path.with_name(self.path.name + ".tmp")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self._tmp, "wb")
-        self._f.write(_header_text(0, _HEADER_RESERVED))
+    def _header(self, count: int) -> bytes:
+        return _header_text(count, _HEADER_RESERVED)
 
-    def write(self, xyz, rgb=None, intensity=None) -> int:
-        xyz, rgb, intensity = check_points(xyz, rgb, intensity)
-        n = xyz.shape[0]
-        if n == 0:
-            return 0
-        rec = np.empty(n, RECORD_DTYPE)
+    def _records(self, xyz, rgb, intensity) -> bytes:
+        rec = np.empty(xyz.shape[0], RECORD_DTYPE)
         rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
         rec["rgb"] = 0x808080 if rgb is None else pack_rgb(rgb)
         rec["intensity"] = 0.0 if intensity is None else intensity
-        self._f.write(rec.tobytes())
-        self.count += n
-        return n
-
-    def close(self) -> int:
-        if self._f is None:
-            return self.count
-        self._f.seek(0)
-        self._f.write(_header_text(self.count, _HEADER_RESERVED))
-        self._f.flush()
-        os.fsync(self._f.fileno())
-        self._f.close()
-        self._f = None
-        os.replace(self._tmp, self.path)
-        return self.count
-
-    def abort(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
-        self._tmp.unlink(missing_ok=True)
-
-    def __enter__(self) -> "PcdWriter":
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
+        return rec.tobytes()
 
 
 def write_pcd(path: str | Path, xyz, rgb=None, intensity=None) -> int:

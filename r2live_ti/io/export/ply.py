@@ -88,46 +88,45 @@ def _header_text(count: int, comments: tuple[str, ...], reserved: int) -> bytes:
     return head + _PAD_OPEN + b" " * pad + _PAD_CLOSE + _TAIL
 
 
-class PlyWriter:
-    """Streaming binary PLY writer. Use as a context manager; on an exception the partial file is removed.
+class StreamingPointWriter:
+    """Streams point records to `<path>.tmp` behind a fixed-size header, rewrites the header with
+    the final count on `close()` and moves the file into place atomically. Use as a context
+    manager; on an exception the partial file is removed (the previous `path` stays untouched).
 
-    `write(xyz, rgb=None, intensity=None)` appends a chunk; missing colours are written as mid-grey
-    (128, 128, 128) and missing intensity as 0. `close()` returns the number of points written.
+    Subclasses give `_header(count) -> bytes` (always the same length) and
+    `_records(xyz, rgb, intensity) -> bytes` for a checked chunk.
     """
 
-    def __init__(self, path: str | Path, comments: tuple[str, ...] = ("r2live_ti",)):
+    def __init__(self, path: str | Path):
         self.path = Path(path)
         self.count = 0
-        self._comments = tuple(str(c).replace("\n", " ") for c in comments)
-        self._reserved = max(_HEADER_RESERVED, _min_header_size(self._comments))
         self._tmp = self.path.with_name(self.path.name + ".tmp")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self._tmp, "wb")
-        self._f.write(_header_text(0, self._comments, self._reserved))
+        self._f = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()/abort()
+        self._f.write(self._header(0))
+
+    def _header(self, count: int) -> bytes:
+        raise NotImplementedError
+
+    def _records(self, xyz: np.ndarray, rgb: np.ndarray | None, intensity: np.ndarray | None) -> bytes:
+        raise NotImplementedError
 
     def write(self, xyz, rgb=None, intensity=None) -> int:
-        """Append points; returns how many were written in this call."""
+        """Append points; returns how many were written in this call. Missing colours are written
+        as mid-grey (128, 128, 128), missing intensity as 0."""
         xyz, rgb, intensity = check_points(xyz, rgb, intensity)
-        n = xyz.shape[0]
-        if n == 0:
+        if xyz.shape[0] == 0:
             return 0
-        rec = np.empty(n, VERTEX_DTYPE)
-        rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-        if rgb is None:
-            rec["red"] = rec["green"] = rec["blue"] = 128
-        else:
-            rec["red"], rec["green"], rec["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-        rec["intensity"] = 0.0 if intensity is None else intensity
-        self._f.write(rec.tobytes())
-        self.count += n
-        return n
+        self._f.write(self._records(xyz, rgb, intensity))
+        self.count += xyz.shape[0]
+        return xyz.shape[0]
 
     def close(self) -> int:
         """Write the final header, flush, and atomically move the file to `path`."""
         if self._f is None:
             return self.count
         self._f.seek(0)
-        self._f.write(_header_text(self.count, self._comments, self._reserved))
+        self._f.write(self._header(self.count))
         self._f.flush()
         os.fsync(self._f.fileno())
         self._f.close()
@@ -136,13 +135,13 @@ class PlyWriter:
         return self.count
 
     def abort(self) -> None:
-        """Discard the partial file (the previous `path`, if any, is left untouched)."""
+        """Discard the partial file."""
         if self._f is not None:
             self._f.close()
             self._f = None
         self._tmp.unlink(missing_ok=True)
 
-    def __enter__(self) -> "PlyWriter":
+    def __enter__(self):
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -150,6 +149,29 @@ class PlyWriter:
             self.close()
         else:
             self.abort()
+
+
+class PlyWriter(StreamingPointWriter):
+    """Streaming binary little-endian PLY writer (x y z float32, red green blue uchar, intensity
+    float32); see StreamingPointWriter. `close()` returns the number of points written."""
+
+    def __init__(self, path: str | Path, comments: tuple[str, ...] = ("r2live_ti",)):
+        self._comments = tuple(str(c).replace("\n", " ") for c in comments)
+        self._reserved = max(_HEADER_RESERVED, _min_header_size(self._comments))
+        super().__init__(path)
+
+    def _header(self, count: int) -> bytes:
+        return _header_text(count, self._comments, self._reserved)
+
+    def _records(self, xyz, rgb, intensity) -> bytes:
+        rec = np.empty(xyz.shape[0], VERTEX_DTYPE)
+        rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        if rgb is None:
+            rec["red"] = rec["green"] = rec["blue"] = 128
+        else:
+            rec["red"], rec["green"], rec["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+        rec["intensity"] = 0.0 if intensity is None else intensity
+        return rec.tobytes()
 
 
 def write_ply(path: str | Path, xyz, rgb=None, intensity=None, comments: tuple[str, ...] = ("r2live_ti",)) -> int:
