@@ -10,14 +10,10 @@ def _load_builtin_sources() -> None:
     if _LOADED:
         return
     _LOADED = True
-    import importlib
+    from . import euroc_source, mcap_source, rosbag_source  # noqa: PLC0415 - registered on first use
 
-    for mod in ("mcap_source", "rosbag_source", "euroc_source"):
-        try:
-            importlib.import_module(f"{__name__}.{mod}").register_source()
-        except ModuleNotFoundError as exc:  # a source module not written yet in this checkout
-            if exc.name != f"{__name__}.{mod}":
-                raise
+    for mod in (mcap_source, rosbag_source, euroc_source):
+        mod.register_source()
 
 
 __all__ = ["DamageReport", "Source", "open_source", "register", "registered"]
