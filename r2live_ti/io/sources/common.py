@@ -611,35 +611,30 @@ class ContainerSource:
     def records_of(self, topic: str, limit: int) -> list[Record]:
         """Up to `limit` decoded records of one topic (any topic with a decodable type), in file
         order, without the time-order buffer; damage goes to this source's report. For inspect."""
-        pipe = RecordPipeline(self.report, self.io_config)
-        out: list[Record] = []
-        raw = self._raw_messages({topic})
-        try:
-            for msg in raw:
-                rec = pipe.decode(msg)
-                if rec is not None:
-                    out.append(rec)
-                    if len(out) >= limit:
-                        break
-        finally:
-            close = getattr(raw, "close", None)
-            if close is not None:
-                close()
-        return out
+        return self._take(topic, limit, RecordPipeline(self.report, self.io_config).decode)
 
     def raw_of(self, topic: str, limit: int) -> list[Any]:
         """Up to `limit` deserialised (not decoded) messages of one topic; undeserialisable ones are
         skipped. For inspect (e.g. to read PointCloud2 field lists)."""
+        def deserialize(msg):
+            try:
+                return msg.deserialize()
+            except Exception:  # noqa: BLE001 - counted by the decoding pass, not here
+                return None
+
+        return self._take(topic, limit, deserialize)
+
+    def _take(self, topic: str, limit: int, convert: Callable[[Any], Any]) -> list[Any]:
+        """The first `limit` non-None `convert(msg)` of one topic's raw messages, file order."""
         out: list[Any] = []
         raw = self._raw_messages({topic})
         try:
             for msg in raw:
-                try:
-                    out.append(msg.deserialize())
-                except Exception:  # noqa: BLE001 - counted by the decoding pass, not here
-                    continue
-                if len(out) >= limit:
-                    break
+                item = convert(msg)
+                if item is not None:
+                    out.append(item)
+                    if len(out) >= limit:
+                        break
         finally:
             close = getattr(raw, "close", None)
             if close is not None:
