@@ -239,6 +239,8 @@ class Estimator:
         self.prop.counters.samples += 1
         while self._pending and self._t(self._pending[0][0]) <= t:
             self._process_pending(t, s)
+        if self._camera is not None and hasattr(self._camera, "on_imu"):
+            self._camera.on_imu(t, s)    # every consumed sample, after the work stamped before it
         t0 = time.perf_counter()
         self._steps.extend(self.prop.propagate_to(self.fs, t, s.gyro_rad_s, s.accel_m_s2))
         self._prop_ms += (time.perf_counter() - t0) * 1e3
