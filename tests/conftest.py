@@ -7,6 +7,9 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+# the estimator's matrices are small (<= ~160x160): threaded BLAS only spins against Taichi's
+# threads (one 157x157 Cholesky took 0.9 s instead of < 1 ms on 2 busy cores); set before numpy loads
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"

@@ -12,6 +12,9 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # keep stdout clean (e.g. for --json)
+# the estimator's matrices are small (<= ~160x160): threaded BLAS only spins against Taichi's
+# threads (one 157x157 Cholesky took 0.9 s instead of < 1 ms on 2 busy cores); set before numpy loads
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from r2live_ti import __version__  # noqa: E402
 from r2live_ti.errors import R2liveError  # noqa: E402
