@@ -6,7 +6,8 @@
 
 Prints a markdown table of per-scan stage times (ms, median / p95 / max after `--warmup` scans)
 and the accuracy (ATE after SE(3) alignment, RPE at 100 m when the path is long enough).
-Stage times are wall-clock after each map call returns (the map facade syncs).
+Stage times are wall-clock after each map call returns (the map facade syncs). `--max-data-s`
+limits a long recording; `--numpy-downsample` preprocesses with the NumPy reference (for A/B runs).
 """
 from __future__ import annotations
 
@@ -39,7 +40,14 @@ def main() -> None:
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--max-data-s", type=float, default=0.0,
+                    help="stop after this many seconds of data of --mcap (0 = all)")
     ap.add_argument("--set", action="append", default=[], help="config override section.key=value")
+    ap.add_argument("--json", type=Path, default=None, help="write the per-scan stage times (ms) here")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="stage clock: wall (perf_counter) or process CPU time (all threads; robust on a loaded machine)")
+    ap.add_argument("--numpy-downsample", action="store_true",
+                    help="preprocess with the NumPy reference instead of the Taichi downsampling kernel")
     args = ap.parse_args()
 
     from r2live_ti import runtime
@@ -53,6 +61,11 @@ def main() -> None:
     from r2live_ti.map import VoxelMap
     from r2live_ti.types import PoseStamped
 
+    if args.clock == "cpu":  # the estimator's stage timer only (its module-level `time` name)
+        import types
+
+        import r2live_ti.estimator.estimator as est_mod
+        est_mod.time = types.SimpleNamespace(perf_counter=time.process_time)
     path = args.mcap
     if path is None:
         from r2live_ti.sim import simulate
@@ -63,11 +76,23 @@ def main() -> None:
         print(f"simulated {args.scenario} in {time.perf_counter() - t0:.1f} s -> {path}")
     cfg = replace(Config(), **_overrides(args.set)) if args.set else Config()
     src = open_source(path, io_config=cfg.io, roles=("imu", "lidar", "ground_truth"))
-    est = Estimator(cfg, src.calibration(), VoxelMap(cfg.map, cfg.lidar, backend="taichi"))
+    kw = {}
+    if not args.numpy_downsample:
+        try:
+            from r2live_ti.map.downsample import VoxelDownsampler
+            kw["downsampler"] = VoxelDownsampler()
+        except ImportError:  # an older checkout without the kernel
+            print("no r2live_ti.map.downsample here: NumPy preprocessing")
+    est = Estimator(cfg, src.calibration(), VoxelMap(cfg.map, cfg.lidar, backend="taichi"), **kw)
+    print(f"preprocess: {'Taichi kernel' if kw else 'NumPy reference'}")
     frames, gt = [], []
     est.subscribe(lambda e: frames.append(e) if isinstance(e, FrameProcessed) else None)
     t0 = time.perf_counter()
+    t_first = None
     for rec in src:
+        t_first = rec.stamp_ns if t_first is None else t_first
+        if args.max_data_s and (rec.stamp_ns - t_first) * 1e-9 > args.max_data_s:
+            break
         if not est.feed(rec) and isinstance(rec, PoseStamped):
             gt.append(rec)
     est.finish()
@@ -79,6 +104,8 @@ def main() -> None:
     for st in rows[0].timings:
         v = np.array([f.timings[st] for f in rows])
         print(f"| {st} | {np.median(v):.2f} | {np.percentile(v, 95):.2f} | {v.max():.2f} |")
+    if args.json:
+        args.json.write_text(json.dumps({st: [f.timings[st] for f in rows] for st in rows[0].timings}))
     traj = Trajectory(stamps_s=np.array([f.stamp_ns for f in frames], np.float64) * 1e-9,
                       p=np.array([f.p_GI for f in frames]),
                       quat_xyzw=np.array([rot_to_quat_xyzw(f.R_GI) for f in frames]))

@@ -5,10 +5,11 @@ Submodules are imported on first use so that `import r2live_ti.kernels` stays ch
 - voxel_hash: open-addressing voxel hash + voxel pool (insert, evict, rebuild, kNN)
 - lidar_update: the fused point-to-plane pass, closed-form plane fit, chunked reduction
 - raycast: ray casting for the simulator (helper D1)
+- downsample: per-scan voxel downsampling (map-insert set + update subset in one launch)
 """
 import importlib
 
-__all__ = ["voxel_hash", "lidar_update", "raycast"]
+__all__ = ["voxel_hash", "lidar_update", "raycast", "downsample"]
 
 
 def __getattr__(name):

@@ -91,6 +91,8 @@ class LidarConfig:
     range_noise_m: float = param(0.02, "m", "LiDAR range noise standard deviation (eq. 15)", min=0.0)
     bearing_noise_rad: float = param(1.5e-3, "rad", "LiDAR beam bearing noise (divergence) standard deviation; with range_noise_m it gives the point covariance of eq. (15)", min=0.0)
     max_residual_m: float = param(0.5, "m", "points with a larger point-to-plane residual are rejected as outliers", min=0.0)
+    robust_cauchy_c: float = param(0.0, "sigma", "Cauchy robust weight of the point-to-plane residuals: w = 1/sigma^2 / (1 + (e / (c sigma))^2) with sigma of eq. (15), re-evaluated every ESIKF iteration; 0 = plain least squares. 1-2 halves the registration error at the true pose on the simulated building; c = 0.5 diverged there (too few effective correspondences once the prior is a few cm off)", min=0.0)
+    robust_from_iteration: int = param(1, "-", "ESIKF iteration (1-based) from which the Cauchy weight (robust_cauchy_c) is applied; earlier iterations are plain least squares from the IMU prior", min=1)
     deskew: bool = param(True, "-", "motion-compensate each point by IMU back-propagation to the scan end")
     extrinsic_R_IL: list = param([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], "-", "rotation of the LiDAR frame in the IMU frame (3x3); overridden by the recording's calibration when present", length=3)
     extrinsic_p_IL: list = param([0.0, 0.0, 0.0], "m", "position of the LiDAR in the IMU frame", length=3)
@@ -132,6 +134,11 @@ class FilterConfig:
     lidar_noise_scale: float = param(1.0, "-", "multiplier on the point-to-plane variances of eq. (15) (accounts for the map-plane uncertainty the point model leaves out)", min=1e-3)
     lidar_gate_sigmas: float = param(3.0, "-", "adaptive outlier gate: |e| <= this * sqrt(range_noise^2 + predicted pose uncertainty at the point's range), clipped to [lidar_gate_min_m, lidar.max_residual_m]; 0 = use lidar.max_residual_m only", min=0.0)
     lidar_gate_min_m: float = param(0.05, "m", "smallest adaptive outlier gate", min=0.0)
+    degenerate_min_eig_ratio: float = param(0.02, "-", "relative degeneracy: a direction of the position part of the LiDAR information whose eigenvalue is below this fraction of the largest is unobserved; the frame is flagged degenerate (0 = off)", min=0.0, max=1.0)
+    restrict_degenerate_update: bool = param(True, "-", "drop the unobserved directions (degenerate_min_eig_ratio) from the LiDAR update so a corridor's axis is left to the IMU prior instead of pulling velocity and accelerometer bias (esikf.restrict_to_observed); LIO only (with a camera the direction is observed)")
+    degenerate_relock_scans: int = param(10, "scans", "after a LiDAR gap (no update for 0.5 s, e.g. a blackout) the first this many scans update unrestricted (restrict_degenerate_update waits): re-locking onto the map needs every direction, and a scan matched from a drifted pose can look degenerate without being so", min=0)
+    gravity_align_window_s: float = param(20.0, "s", "after this long with LiDAR updates (and a heading change of gravity_align_min_yaw_deg), re-estimate gravity in the map frame and the accelerometer bias from the velocity innovations (estimator/gravity.py; corrects the tilt the static initialiser takes from the bias; LIO only); 0 = off", min=0.0)
+    gravity_align_min_yaw_deg: float = param(90.0, "deg", "heading span needed before the gravity alignment (separates the bias from the tilt)", min=0.0)
 
 
 @dataclass(frozen=True)
@@ -165,6 +172,8 @@ class CameraConfig:
     landmark_max_unseen_frames: int = param(30, "frames", "landmarks not observed for this many frames are dropped", min=1)
     max_landmarks: int = param(3000, "landmarks", "landmark store capacity; the least recently seen are dropped beyond it", min=10)
     depth_prior_std_m: float = param(0.1, "m", "depth standard deviation of a landmark placed by the LiDAR-map depth prior", min=0.0)
+    anchor_landmarks: bool = param(False, "-", "with filter.estimate_extrinsic, landmarks are kept in the camera frame of the image that positioned them (its IMU pose held fixed) and follow the current camera-IMU extrinsic. Turn on when the extrinsic is uncertain (calibrating it online): without it a landmark placed with a wrong extrinsic confirms that extrinsic and the estimate does not converge (2 deg / 5 cm stay at 1.8 deg / 4 cm). Off by default: with an accurate extrinsic the anchored model lets the extrinsic absorb pose errors (the anchor poses are treated as exact), demo LIVO ATE 0.024 vs 0.0085 m")
+    landmark_pose_cov: bool = param(False, "-", "add the IMU pose covariance of a landmark's anchor image to its covariance Sigma_Ps (eq. 20): the landmark then carries the pose uncertainty it was positioned with")
     depth_prior_over_triangulation: bool = param(True, "-", "a landmark placed on the LiDAR map (at the first keyframe with LiDAR depth for it) keeps that position instead of being re-placed or re-triangulated from the filter's poses (whose monocular scale drifts where the LiDAR is degenerate)")
 
 
@@ -175,6 +184,19 @@ class WindowConfig:
     max_iterations: int = param(8, "-", "Levenberg-Marquardt iterations per solve", min=1)
     huber_px: float = param(1.5, "px", "Huber threshold of the reprojection factors", min=0.0)
     estimate_time_offset: bool = param(True, "-", "estimate the camera time offset t_d")
+    threaded: bool = param(False, "-", "solve on a worker thread off the filter's critical path (results applied at the next camera update; timing-dependent) instead of synchronously right after each keyframe (deterministic: identical results run to run; the default for batch runs)")
+    time_offset_max_change_s: float = param(0.05, "s", "the window's t_d estimate is clipped to the initial camera_time_offset_s +- this; the estimator's IMU lag grows by it so images stay in order as t_d moves", min=0.0)
+    fix_lidar_poses: bool = param(False, "-", "hold the keyframe poses at the filter's (LiDAR-inertial) estimate as R2LIVE does; false = soft pose prior with the filter's 6x6 pose covariance, so the camera can correct them within that covariance")
+    estimate_extrinsic: bool = param(True, "-", "estimate the camera-IMU extrinsic R_IC, p_IC in the window (prior: the filter's covariance or filter.init_ext_*_std)")
+    time_offset_prior_std_s: float = param(0.05, "s", "standard deviation of the prior on the camera time offset t_d (centred on the initial value)", min=1e-9)
+    velocity_prior_std_m_s: float = param(0.1, "m/s", "prior std of the velocity of a keyframe without an incoming IMU factor (the first one)", min=1e-9)
+    gyro_bias_prior_std: float = param(0.01, "rad/s", "prior std of the gyro bias of a keyframe without an incoming IMU factor", min=1e-12)
+    accel_bias_prior_std: float = param(0.1, "m/s^2", "prior std of the accelerometer bias of a keyframe without an incoming IMU factor", min=1e-12)
+    landmark_prior_min_obs: int = param(2, "observations", "landmarks with fewer window observations keep the front end's full prior (P_G, cov_G); better observed ones get it scaled by landmark_prior_weight", min=0)
+    landmark_prior_weight: float = param(0.01, "-", "information scale of the front-end landmark prior for well-observed landmarks (0.01 = std x10; a weak anchor, the front end triangulated from the same images)", min=0.0, max=1.0)
+    outlier_gate_px: float = param(10.0, "px", "observations whose reprojection error exceeds this at the start of a solve are left out of it and counted as outliers (0 = no gate)", min=0.0)
+    min_depth_m: float = param(0.05, "m", "observations of points closer than this in front of the camera are left out", min=0.0)
+    convergence_chi2: float = param(0.01, "-", "Levenberg-Marquardt stops when a step changes the cost (sum of squared whitened residuals) by less than this (0.01 = a step of about 0.1 sigma)", min=0.0)
 
 
 @dataclass(frozen=True)

@@ -149,3 +149,42 @@ def test_fast_scalar_helpers_match_geometry():
         np.testing.assert_allclose(E, exp_so3(r), atol=1e-14)
         np.testing.assert_allclose(J, jr(r), atol=1e-13)
         np.testing.assert_array_equal(_skew3(r), skew(r))
+
+
+def test_half_full_helper_matches_exp_jr3():
+    from r2live_ti.estimator.imu import _exp_jr3, _exp_jr_half_full
+
+    rng = np.random.default_rng(14)
+    for scale in (1e-9, 1e-5, 1.5e-4, 1e-3, 0.1, 1.0, 3.0):
+        r = rng.normal(size=3) * scale
+        E, Jh, Ew, Jw = _exp_jr_half_full(r)
+        for got, want in zip((E, Jh, Ew, Jw), _exp_jr3(0.5 * r) + _exp_jr3(r)):
+            np.testing.assert_allclose(got, want, atol=1e-14)
+
+
+def test_step_equals_the_dense_reference_form():
+    """ImuPropagator.step (terms computed once) equals propagate_mean + error_jacobians +
+    noise_covariance applied with the dense 21x21 products, over many steps."""
+    rng = np.random.default_rng(15)
+    cfg = ImuConfig()
+    M = rng.normal(size=(DIM, DIM))
+    nav0 = random_nav(rng)
+    fast = FilterState(nav0, M @ M.T * 1e-3)
+    ref_nav, ref_P = nav0, M @ M.T * 1e-3
+    prop = ImuPropagator(cfg)
+    for k in range(400):
+        gyro, accel = rng.normal(size=3) * 1.5, rng.normal(size=3) * 3 + [0, 0, 9.81]
+        dt = 0.005 * (1.0 + 0.2 * rng.uniform(-1, 1))
+        rec = prop.step(fast, gyro, accel, dt)
+        F, Fw = error_jacobians(ref_nav, gyro, accel, dt)
+        ref_P = F @ ref_P @ F.T + Fw @ noise_covariance(cfg, dt) @ Fw.T
+        ref_P = 0.5 * (ref_P + ref_P.T)
+        assert rec.t0_s == ref_nav.t_s and rec.dt_s == dt
+        np.testing.assert_allclose(rec.w_I, gyro - ref_nav.b_g, atol=1e-14)
+        ref_nav = propagate_mean(ref_nav, gyro, accel, dt, prop.g_G)
+    scale = np.abs(ref_P).max()
+    assert np.abs(fast.P - ref_P).max() <= 1e-12 * scale
+    np.testing.assert_allclose(fast.nav.R_GI, ref_nav.R_GI, atol=1e-12)
+    np.testing.assert_allclose(fast.nav.v_G, ref_nav.v_G, atol=1e-11)
+    np.testing.assert_allclose(fast.nav.p_GI, ref_nav.p_GI, atol=1e-11)
+    assert fast.nav.t_s == pytest.approx(ref_nav.t_s, abs=1e-12)

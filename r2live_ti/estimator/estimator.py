@@ -17,7 +17,8 @@ older than the newest sample, so images stamped late can still be fused in order
 
 Initialisation: IMU samples go to the static initialiser until a resting window is found (see
 imu.StaticInitializer); scans before that are dropped (counted). The first scan after
-initialisation only builds the map.
+initialisation only builds the map. `initialize(nav, P, stamp_ns=...)` starts the filter from a
+given state instead (e.g. a ground-truth initial state; no resting window needed).
 
 Time: stamps are int64 ns at the interface; inside, float64 seconds from `t0_ns` (the first
 record fed, unless given). Events carry both.
@@ -41,14 +42,14 @@ from typing import Callable
 import numpy as np
 
 from ..config import Config, ImuConfig
-from ..errors import CalibrationError, ConfigError, EstimatorError
+from ..errors import CalibrationError, ConfigError, EstimatorError, InitializationError
 from ..types import CameraFrame, ImuSample, LidarScan
-from .deskew import (cap_indices, deskew_points, transform_points, voxel_downsample_indices,
-                     voxel_first_indices)
-from .esikf import UpdateResult, iterated_update
+from .deskew import cap_indices, deskew_points, deskew_table, downsample_select, transform_points
+from .esikf import ObservedSubspaceModel, UpdateResult, iterated_update
+from .gravity import GravityAligner
 from .imu import ImuPropagator, ImuStep, StaticInit, StaticInitializer
 from .models.lidar_plane import LidarPlaneModel
-from .state import POSE_NAMES, FilterState, NavState, initial_covariance
+from .state import POSE_NAMES, FilterState, NavState, indices, initial_covariance
 
 log = logging.getLogger(__name__)
 
@@ -141,14 +142,19 @@ class Estimator:
     """LiDAR-inertial ESIKF over a voxel map (R2LIVE Section IV); see the module docstring."""
 
     def __init__(self, config: Config, calibration: dict | None, lidar_map, *, t0_ns: int | None = None,
-                 camera: bool = True):
+                 camera: bool = True, downsampler=None):
         """`camera`: fuse images (Section IV-H) when the calibration has a "camera" entry and
-        camera.enabled is set; False gives LiDAR-inertial odometry only."""
+        camera.enabled is set; False gives LiDAR-inertial odometry only. `downsampler`: an object
+        with `select(points, fine_m, coarse_m) -> (keep, sub)` (e.g. r2live_ti.map.downsample.
+        VoxelDownsampler, the Taichi kernel); None uses the NumPy reference (same indices). When it
+        also has `deskew(points_I, t_s, t0_s, table)` the deskew runs there too (same result)."""
         if config.filter.error_state != "so3":
             raise ConfigError(f"filter.error_state {config.filter.error_state!r} (the DRI right-invariant SE_2(3) "
                               "formulation) is not implemented yet; use 'so3'")
         self.cfg = config
         self.map = lidar_map
+        self._downsample = downsampler.select if downsampler is not None else downsample_select
+        self._deskew_kernel = getattr(downsampler, "deskew", None)  # optional, same result as deskew_points
         calib = dict(calibration or {})
         self.R_IL, self.p_IL = self._extrinsic_IL(calib)
         self.R_IC, self.p_IC = _rigid(calib["T_IC"], "T_IC") if "T_IC" in calib else (np.eye(3), np.zeros(3))
@@ -173,6 +179,7 @@ class Estimator:
         self._prop_ms = 0.0
         self._gap_since_frame = False
         self._map_intensity: np.ndarray | None = None
+        self._input_pending = False   # started by initialize(): the IMU input at the start is not known yet
         if camera and config.camera.enabled and "camera" in calib:
             self._enable_camera(calib)
 
@@ -200,6 +207,48 @@ class Estimator:
     def pose_covariance(self) -> np.ndarray | None:
         """6x6 covariance of [dr_GI, dp_GI] (rad, m; right perturbation) for NEES."""
         return None if self.fs is None else self.fs.marginal(POSE_NAMES)
+
+    def initialize(self, nav: NavState, P: np.ndarray | None = None, *, stamp_ns: int | None = None) -> None:
+        """Start the filter from a given state instead of the static initialiser.
+
+        nav: the state at the start (R_GI, p_GI, v_G in m/s, biases; its R_IC / p_IC are used as
+        given, so pass the calibration's extrinsic); P: its 21x21 error-state covariance (state.LAYOUT
+        order, SI units squared), default from the filter.init_*_std parameters (the extrinsic blocks
+        zero unless filter.estimate_extrinsic); stamp_ns: the start time (int64 ns, the clock of the
+        records; default nav.t_s seconds after the estimator's t0_ns). Call before feeding records
+        stamped after the start: IMU samples up to the start only give the input there, scans and
+        images before it are skipped as late. Raises InitializationError when already initialised
+        or when the state or P is not usable."""
+        if self.fs is not None:
+            raise InitializationError("the estimator is already initialised; create a new Estimator to restart")
+        if stamp_ns is None and self.t0_ns is None:
+            raise InitializationError("initialize() needs stamp_ns (or an Estimator constructed with t0_ns)")
+        t_s = self._t(stamp_ns) if stamp_ns is not None else float(nav.t_s)
+        nav = dataclasses.replace(nav, t_s=t_s)
+        if not nav.is_finite():
+            raise InitializationError("initialize(): the given state has non-finite entries")
+        self.fs = FilterState(nav, self._initial_P(P))
+        self.gravity_alignment, self._gravity = None, None     # a given state needs no gravity alignment
+        self._input_pending = True
+        self._last_imu_ns = int(round(self.t0_ns + t_s * 1e9))
+        log.info("initialised at t=%.3f s from a given state", t_s)
+        self._emit(Initialized(t_s, self._last_imu_ns, nav.R_GI, nav.b_g, nav.b_a, float("nan")))
+
+    def _initial_P(self, P: np.ndarray | None) -> np.ndarray:
+        f = self.cfg.filter
+        if P is None:
+            P = initial_covariance(f.init_pos_std_m, f.init_rot_std_rad, f.init_vel_std_m_s, f.init_gyro_bias_std,
+                                   f.init_accel_bias_std, f.init_ext_rot_std_rad, f.init_ext_pos_std_m)
+            if not f.estimate_extrinsic:
+                for name in ("r_IC", "p_IC"):
+                    P[np.ix_(indices(name), indices(name))] = 0.0
+            return P
+        P = np.array(P, dtype=np.float64)
+        if P.shape != (21, 21) or not np.all(np.isfinite(P)) or np.abs(P - P.T).max() > 1e-9 * max(np.abs(P).max(), 1.0) \
+                or np.linalg.eigvalsh(0.5 * (P + P.T))[0] < -1e-12 * max(np.abs(P).max(), 1.0):
+            raise InitializationError("initialize(): P must be a finite, symmetric positive semi-definite 21x21 "
+                                      "matrix in the state.LAYOUT order")
+        return 0.5 * (P + P.T)
 
     def feed(self, record) -> bool:
         """Dispatch one record by type to feed_imu / feed_lidar / feed_image. Other records (e.g.
@@ -233,6 +282,11 @@ class Estimator:
         if self.fs is None:
             self._feed_init(s, t)
             return
+        if self._input_pending:                 # after initialize(): the input at the start
+            self.prop.reset(s.gyro_rad_s, s.accel_m_s2)
+            self._input_pending = t <= self.fs.nav.t_s
+            if self._input_pending:
+                return
         if t <= self.fs.nav.t_s:
             self.prop.counters.out_of_order += 1
             return
@@ -267,7 +321,8 @@ class Estimator:
     def _enable_camera(self, calib: dict) -> None:
         from .vio import CameraUpdateHandler, VisualFrontEnd  # noqa: PLC0415 - OpenCV only when used
 
-        handler = CameraUpdateHandler(VisualFrontEnd(self.cfg, calib), self.cfg, emit=self._emit)
+        handler = CameraUpdateHandler(VisualFrontEnd(self.cfg, calib), self.cfg, emit=self._emit,
+                                      imu_config=self.imu_cfg)   # the recording's IMU noise (preintegration)
         self.set_camera_handler(handler, handler.max_delay_s)
 
     def set_camera_handler(self, handler, max_delay_s: float = 0.0) -> None:
@@ -293,7 +348,8 @@ class Estimator:
         self._push(stamp, "camera", frame)
 
     def finish(self) -> None:
-        """Process scans still waiting for IMU when the data ends (short extrapolation only)."""
+        """Process scans still waiting for IMU when the data ends (short extrapolation only); then
+        the camera handler's `finish(fs)` if it has one (the sliding window drains its worker)."""
         while self._imu_q:
             self._consume_imu(self._imu_q.popleft())
         while self._pending and self.fs is not None:
@@ -306,6 +362,8 @@ class Estimator:
             self._process_pending(self._t(stamp), ImuSample(stamp, g, a))
         self.counters.scans_dropped_at_end += len(self._pending)
         self._pending.clear()
+        if self._camera is not None and hasattr(self._camera, "finish"):
+            self._camera.finish(self.fs)   # e.g. drain the sliding-window worker (vio.CameraUpdateHandler)
 
     def summary(self) -> dict:
         """Run counters for the report."""
@@ -346,6 +404,9 @@ class Estimator:
         P0 = initial_covariance(f.init_pos_std_m, f.init_rot_std_rad, f.init_vel_std_m_s, f.init_gyro_bias_std,
                                 f.init_accel_bias_std, f.init_ext_rot_std_rad, f.init_ext_pos_std_m)
         self.fs = FilterState(nav, P0)
+        self.gravity_alignment = None
+        self._gravity = (GravityAligner(self.prop.g_G, f.gravity_align_window_s, np.radians(f.gravity_align_min_yaw_deg))
+                         if f.gravity_align_window_s > 0.0 else None)
         if not f.estimate_extrinsic:
             self.fs.set_block("r_IC", np.zeros((3, 3)))
             self.fs.set_block("p_IC", np.zeros((3, 3)))
@@ -408,7 +469,9 @@ class Estimator:
         tm["preprocess"] = (t1 - t_start) * 1e3
         # 2. deskew to the scan end
         nav = self.fs.nav
-        if self.cfg.lidar.deskew:
+        if self.cfg.lidar.deskew and self._deskew_kernel is not None and self._steps and pts_I.shape[0]:
+            pts_I = self._deskew_kernel(pts_I, t_pts, *deskew_table(list(self._steps), nav.R_GI, nav.p_GI))
+        elif self.cfg.lidar.deskew:
             pts_I = deskew_points(pts_I, t_pts, list(self._steps), nav.R_GI, nav.p_GI)
         self._steps.clear()
         t2 = time.perf_counter()
@@ -432,18 +495,22 @@ class Estimator:
 
         The M points are the scan downsampled at lidar.map_insert_voxel_m (inserted into the map);
         the update subset is that set downsampled again at lidar.downsample_voxel_m (first point
-        of each coarse voxel: one cheap unique instead of a second centroid pass).
+        of each coarse voxel: one cheap pass instead of a second centroid pass). Both levels come
+        from one `downsampler.select` call (one kernel launch with the Taichi downsampler).
         """
         lc = self.cfg.lidar
         p_L = scan.points_xyz[::lc.point_stride]
         dt = scan.time_offset_s[::lc.point_stride]
-        ok = np.all(np.isfinite(p_L), axis=1) & np.isfinite(dt)
-        p_L, dt = p_L[ok], dt[ok]
+        ok = np.isfinite(p_L).all(axis=1) & np.isfinite(dt)
+        all_ok = bool(ok.all())
+        if not all_ok:
+            p_L, dt = p_L[ok], dt[ok]
         fine = lc.map_insert_voxel_m if 0.0 < lc.map_insert_voxel_m < lc.downsample_voxel_m else lc.downsample_voxel_m
-        keep = voxel_downsample_indices(p_L, fine)
+        coarse = lc.downsample_voxel_m if fine != lc.downsample_voxel_m else 0.0
+        keep, upd = self._downsample(p_L, fine, coarse)
         p_L, dt = p_L[keep], dt[keep]
-        self._map_intensity = scan.intensity[::lc.point_stride][ok][keep]  # goes with the map points
-        upd = np.arange(keep.size) if fine == lc.downsample_voxel_m else voxel_first_indices(p_L, lc.downsample_voxel_m)
+        inten = scan.intensity[::lc.point_stride]
+        self._map_intensity = (inten if all_ok else inten[ok])[keep]  # goes with the map points
         p_I = transform_points(self.R_IL, self.p_IL, p_L)
         return p_I, self._t(scan.stamp_ns) + dt.astype(np.float64), upd
 
@@ -452,8 +519,21 @@ class Estimator:
         lc, f = self.cfg.lidar, self.cfg.filter
         sel = cap_indices(pts_I.shape[0], lc.max_points_per_update)
         pts = pts_I[sel]
-        return [LidarPlaneModel(self.map, pts.astype(np.float32), f.min_lidar_inliers, origin_I=self.p_IL,
-                                noise_scale=f.lidar_noise_scale, gate_m=self._gate(pts))]
+        lid = LidarPlaneModel(self.map, pts.astype(np.float32), f.min_lidar_inliers, origin_I=self.p_IL,
+                              noise_scale=f.lidar_noise_scale, gate_m=self._gate(pts))
+        if f.degenerate_min_eig_ratio <= 0.0 or pts.shape[0] == 0:
+            return [lid]
+        # relative degeneracy of the position information (esikf.restrict_to_observed); not while
+        # re-locking after a LiDAR gap (filter.degenerate_relock_scans), and not with a camera,
+        # which observes the direction the LiDAR does not (LIVO tunnel 20 s: 0.140 m unrestricted,
+        # 0.171 m restricted)
+        t_last = getattr(self, "_last_update_t", None)   # None: the first update, nothing to re-lock
+        if t_last is not None and self.fs.nav.t_s - t_last > 0.5:
+            self._relock_left = f.degenerate_relock_scans
+        relock = getattr(self, "_relock_left", 0) > 0
+        self._relock_left = max(getattr(self, "_relock_left", 0) - 1, 0)
+        return [ObservedSubspaceModel(lid, f.degenerate_min_eig_ratio,
+                                      restrict=f.restrict_degenerate_update and not relock and self._camera is None)]
 
     def _gate(self, pts_I: np.ndarray) -> float | None:
         """Adaptive residual gate from the prior: k * sqrt(s_r^2 + s_p^2 + (range * s_rot)^2)."""
@@ -469,8 +549,11 @@ class Estimator:
     def _update(self, pts_I: np.ndarray, health: dict) -> UpdateResult:
         f = self.cfg.filter
         models = self._update_models(pts_I)
+        prior = self.fs.nav
         res = iterated_update(self.fs, models, f.max_iterations, f.convergence_eps)
-        lid = models[0]
+        if res.updated:
+            self._align_gravity(prior, health)
+        lid = getattr(models[0], "inner", models[0])
         health.update(iterations=res.iterations, converged=res.converged, dx_max=res.dx_max,
                       updated=res.updated, too_few_correspondences=bool(lid.too_few or not res.updated),
                       n_queried=int(lid.points_I.shape[0]), gate_m=lid.gate_m if lid.gate_m is not None
@@ -483,16 +566,47 @@ class Estimator:
         health.update(nis=res.nis, nis_dof=res.nis_dof, nis_per_dof=res.nis / max(res.nis_dof, 1),
                       correction_rot_rad=float(np.linalg.norm(res.correction[0:3])),
                       correction_pos_m=float(np.linalg.norm(res.correction[3:6])))
-        self._information_health(res, health)
+        self._information_health(res, health, models[0])
         return res
 
-    def _information_health(self, res: UpdateResult, health: dict) -> None:
-        A = res.last["lidar"].A
+    def _align_gravity(self, prior: NavState, health: dict) -> None:
+        """Feed the velocity innovation to the gravity aligner; once it is ready, propagate with
+        the map-frame gravity it found and restart the accelerometer bias from its estimate."""
+        al, nav = getattr(self, "_gravity", None), self.fs.nav
+        t_last, self._last_update_t = getattr(self, "_last_update_t", None), nav.t_s
+        if al is None or al.done or t_last is None or self._camera is not None:
+            return  # with a camera, its updates also correct v between scans: not accounted for
+        al.add(nav.t_s, nav.t_s - t_last, prior.v_G, nav.v_G, nav.R_GI, prior.b_a)
+        if not al.ready(nav.t_s):
+            return
+        out = al.solve()
+        if out is None:
+            return
+        self.prop.g_G = out.g_M
+        self.fs.set_nav(nav.with_(b_a=out.accel_bias))
+        self.gravity_alignment = out
+        health.update(gravity_aligned=True, gravity_tilt_rad=out.tilt_rad)
+        log.info("gravity aligned after %d scans (heading span %.0f deg): map frame tilted %.3f deg, b_a %s",
+                 out.n_scans, np.degrees(out.yaw_span_rad), np.degrees(out.tilt_rad), np.round(out.accel_bias, 4))
+
+    def _information_health(self, res: UpdateResult, health: dict, model=None) -> None:
+        """Information health of the LiDAR block (before any subspace restriction). Degenerate:
+        the absolute test (smallest position eigenvalue < filter.degenerate_min_info) or the
+        relative one (a position eigenvalue below filter.degenerate_min_eig_ratio of the largest;
+        `model` is the esikf.ObservedSubspaceModel that analysed it); degenerate_dirs counts the
+        latter's directions, degenerate_axis is the first one (unit vector in G)."""
+        A, n_drop = res.last["lidar"].A, 0
+        obs = getattr(model, "last_obs", None)
+        if obs is not None:
+            A, n_drop = model.last_full.A, obs.n_dropped
+            health.update(info_eig_ratio=obs.min_ratio, degenerate_dirs=n_drop,
+                          degenerate_axis=obs.dropped[:, 0].copy() if n_drop else np.zeros(3),
+                          update_restricted=bool(n_drop and model.restrict))
         eig = np.linalg.eigvalsh(0.5 * (A + A.T))
         Ap = A[3:6, 3:6]
         pe = np.linalg.eigvalsh(0.5 * (Ap + Ap.T))
         health.update(info_min_eig=float(eig[0]), info_pos_eig=pe, info_pos_axes=np.diag(Ap).copy(),
-                      degenerate=bool(pe[0] < self.cfg.filter.degenerate_min_info))
+                      degenerate=bool(pe[0] < self.cfg.filter.degenerate_min_info or n_drop > 0))
         self.counters.degenerate_frames += int(health["degenerate"])
 
     def _map_step(self, pts_I, t_end, health, result, tm) -> None:

@@ -75,6 +75,33 @@ def _exp_jr3(r) -> tuple[np.ndarray, np.ndarray]:
     return _I3 + A * K + B * K2, _I3 - B * K + C * K2
 
 
+_EYE21 = np.eye(DIM)
+
+
+def _exp_jr_half_full(r) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(Exp(r/2), J_r(r/2), Exp(r), J_r(r)) for one rotation vector; equal to `_exp_jr3` of r/2 and
+    r (tested). Each is a I + b K + c K^2 with K = [r]x and K^2 = r r^T - |r|^2 I, so all four come
+    from one (4x3) @ (3x9) product. Taylor series below 1e-4 rad as in `_exp_jr3`."""
+    x, y, z = float(r[0]), float(r[1]), float(r[2])
+    t2 = x * x + y * y + z * z
+    coef = []
+    for sc, tt2 in ((0.5, 0.25 * t2), (1.0, t2)):
+        if tt2 < 1e-8:
+            A, B, C = 1.0 - tt2 / 6.0, 0.5 - tt2 / 24.0, 1.0 / 6.0 - tt2 / 120.0
+        else:
+            t = math.sqrt(tt2)
+            sn, c = math.sin(t), math.cos(t)
+            A, B, C = sn / t, (1.0 - c) / tt2, (t - sn) / (tt2 * t)
+        s2 = sc * sc
+        for b, c2 in ((A * sc, B * s2), (-B * sc, C * s2)):   # Exp, then J_r
+            coef.append((1.0 - c2 * t2, b, c2))
+    basis = np.array([[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                      [0.0, -z, y, z, 0.0, -x, -y, x, 0.0],
+                      [x * x, x * y, x * z, x * y, y * y, y * z, x * z, y * z, z * z]])
+    out = (np.array(coef) @ basis).reshape(4, 3, 3)
+    return out[0], out[1], out[2], out[3]
+
+
 def gravity_vector(gravity_m_s2: float) -> np.ndarray:
     """g in G (z up): [0, 0, -|g|] m/s^2."""
     return np.array([0.0, 0.0, -float(gravity_m_s2)])
@@ -171,6 +198,8 @@ class ImuPropagator:
         self.cfg = cfg
         self.g_G = gravity_vector(cfg.gravity_m_s2) if g_G is None else np.asarray(g_G, np.float64)
         self.counters = ImuCounters()
+        self._q_density2 = np.repeat([cfg.gyro_noise_density ** 2, cfg.accel_noise_density ** 2,
+                                      cfg.gyro_random_walk ** 2, cfg.accel_random_walk ** 2], 3)
         self._u: tuple[np.ndarray, np.ndarray] | None = None
         self._gap_flag = False
 
@@ -190,14 +219,39 @@ class ImuPropagator:
         return f
 
     def step(self, fs: FilterState, gyro, accel, dt_s: float) -> ImuStep:
-        """One ZOH step of eq. (5) and eq. (7) with a held input."""
+        """One ZOH step of eq. (5) and eq. (7) with a held input. Same numbers as
+        `propagate_mean` + `error_jacobians` + `noise_covariance` (to ~1e-15, tested), with the
+        rotation terms computed once per step instead of once per function."""
         nav = fs.nav
-        F, Fw = error_jacobians(nav, gyro, accel, dt_s)
         w = np.asarray(gyro, np.float64) - nav.b_g
-        a_G = nav.R_GI @ (_exp_jr3(0.5 * dt_s * w)[0] @ (np.asarray(accel, np.float64) - nav.b_a)) + self.g_G
-        rec = ImuStep(nav.t_s, dt_s, nav.R_GI, nav.p_GI, nav.v_G, w, a_G)
-        fs.set_nav(propagate_mean(nav, gyro, accel, dt_s, self.g_G))
-        fs.propagate_cov(F, Fw @ noise_covariance(self.cfg, dt_s) @ Fw.T)
+        a = np.asarray(accel, np.float64) - nav.b_a
+        E, Jh, Ew, Jw = _exp_jr_half_full(w * dt_s)
+        R = nav.R_GI
+        RE = R @ E
+        a_G = RE @ a + self.g_G
+        RESa = RE @ _skew3(a)
+        h = 0.5 * dt_s
+        v_r = -dt_s * (RESa @ E.T)           # -R [E a]x dt
+        v_g = (h * dt_s) * (RESa @ Jh)       # C dt
+        v_a = -dt_s * RE
+        Jr_dt = Jw * dt_s
+        F = _EYE21.copy()                    # eq. (7), Appendix A (see error_jacobians)
+        F[_R, _R] = Ew.T
+        F[_R, _BG] = -Jr_dt
+        F[_V, _R], F[_V, _BG], F[_V, _BA] = v_r, v_g, v_a
+        F[_P, _V] = dt_s * _I3
+        F[_P, _R], F[_P, _BG], F[_P, _BA] = h * v_r, h * v_g, h * v_a
+        Fw = np.zeros((DIM, NOISE_DIM))
+        Fw[_R, 0:3] = -Jr_dt
+        Fw[_V, 0:3], Fw[_V, 3:6] = v_g, v_a
+        Fw[_P, 0:3], Fw[_P, 3:6] = h * v_g, h * v_a
+        Fw[_BG, 6:9] = dt_s * _I3
+        Fw[_BA, 9:12] = dt_s * _I3
+        q = self._q_density2 / max(dt_s, 1e-9)  # noise_covariance's diagonal
+        rec = ImuStep(nav.t_s, dt_s, R, nav.p_GI, nav.v_G, w, a_G)
+        fs.set_nav(NavState._fresh(R @ Ew, nav.p_GI + nav.v_G * dt_s + (0.5 * dt_s * dt_s) * a_G, nav.R_IC,
+                                   nav.p_IC, nav.v_G + a_G * dt_s, nav.b_g, nav.b_a, nav.t_s + dt_s))
+        fs.propagate_cov(F, (Fw * q) @ Fw.T)
         return rec
 
     def propagate_to(self, fs: FilterState, t_s: float, gyro, accel) -> list[ImuStep]:
