@@ -6,7 +6,7 @@ reduction alone (vs (H*w).T @ H), for 5k / 20k / 100k points. Parity is checked 
 Prints a markdown table of ms per call (median / p95 after warm-up) and the speed ratio.
 
     python3 benchmarks/bench_kernels.py [--arch cpu|cuda|vulkan] [--sizes 5000 20000 100000]
-                                        [--reps 20] [--write docs/benchmarks_kernels.md]
+                                        [--reps 20] [--threads N] [--write docs/benchmarks_kernels.md]
 
 The scene is a deterministic synthetic room (tilted walls, 0.3 mm..3 mm noise): a 300k-point map
 (0.5 m voxels, 20 points each) and query scans drawn from the same surfaces at a pose 2 cm / 1 deg
@@ -152,9 +152,10 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 100000])
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--map-points", type=int, default=300_000)
+    ap.add_argument("--threads", type=int, default=0, help="Taichi CPU threads (0 = all cores)")
     ap.add_argument("--write", type=Path, default=None, help="also write the table to this markdown file")
     args = ap.parse_args(argv)
-    used = runtime.init(args.arch)
+    used = runtime.init(args.arch, cpu_max_num_threads=args.threads or None)
     import taichi as ti
 
     from r2live_ti.kernels import lidar_update as lu
@@ -166,7 +167,8 @@ def main(argv=None) -> int:
     maps = (VoxelMap(cfg.map, cfg.lidar, backend="taichi"), VoxelMap(cfg.map, cfg.lidar, backend="numpy"))
     for m in maps:
         m.insert(cloud, np.zeros(3))
-    head = [f"# Kernel benchmark ({used}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
+    threads = f"{args.threads} threads" if args.threads else f"{os.cpu_count()} CPUs"
+    head = [f"# Kernel benchmark ({used}, {threads}, {platform.processor() or platform.machine()}, "
             f"load average {os.getloadavg()[0]:.1f})", "",
             f"Map: {maps[0].num_points} points in {maps[0].num_voxels} voxels (0.5 m, <= 20 per voxel). "
             "Wall ms per call, median / p95 after warm-up; 'cpu' = median process CPU ms per call "

@@ -2,8 +2,9 @@
 
 One kernel launch per ESIKF iteration (`lidar_pass`). Per point p_I (IMU frame, f32):
 1. p_G = R_GI p_I + p_GI (f64);
-2. K nearest map points over the point's voxel and its neighbours (voxel_hash.knn_topk); reject
-   when fewer than K are found within max_knn_dist_m;
+2. K nearest map points over the point's voxel and its neighbours (voxel_hash.knn_topk; with 7
+   voxels the neighbourhood's pool indices are resolved once per run of points in the same voxel,
+   knn7_cached, same result); reject when fewer than K are found within max_knn_dist_m;
 3. plane fit in closed form: centroid c and covariance (1/K) sum (q - c)(q - c)^T, eigenvalues
    by the trigonometric method and the smallest eigenvector from cross products of the rows of
    (C - lambda_min I), all f64 (no ti.sym_eig, which returned a wrong vector on a near-collinear
@@ -14,6 +15,8 @@ One kernel launch per ESIKF iteration (`lidar_pass`). Per point p_I (IMU frame, 
 5. weight w = 1/sigma^2, eq. (15): sigma^2 = F_p Sigma_n F_p^T with F_p = n^T R_GI and
    Sigma_n = s_r^2 b b^T + (rho s_b)^2 (I - b b^T) (b unit beam from the LiDAR origin o_I, rho the
    range), i.e. sigma^2 = s_r^2 cos^2 + (rho s_b)^2 sin^2 of the incidence angle, floored;
+   with a Cauchy scale c > 0 the weight is w / (1 + e^2 w / c^2) (IRLS weight of the Cauchy
+   loss at the current iterate: down-weights wrong associations, c in units of sigma);
 6. Jacobian row (Appendix D, right perturbation): H = [-n^T R_GI [p_I]x, n^T] = [p_I x R^T n, n];
 7. reduction: per chunk of points (one thread each) f64 partial sums of w H^T H (21 unique),
    w H^T e, count, w e^2 and rejection counts; then a parallel-over-entries, ordered sum over the
@@ -26,14 +29,16 @@ import math
 
 import taichi as ti
 
-from .voxel_hash import knn_topk, nd_f32_2, nd_f32_3, nd_f64_1, nd_f64_2, nd_i32_1, nd_i32_2
+from .voxel_hash import (OFFSETS_7, box_gap2, find_voxel, knn_topk, nd_f32_2, nd_f32_3, nd_f64_1, nd_f64_2,
+                         nd_i32_1, nd_i32_2)
 
 # layout of the parameter array prm (f64)
 P_R, P_T, P_O = 0, 9, 12            # R_GI row-major (9), p_GI (3), LiDAR origin in I (3)
 P_VOXEL, P_MAXD2, P_PLANE = 15, 16, 17
 P_MINRATIO, P_MAXRATIO = 18, 19
 P_SR2, P_SB2, P_MAXRES, P_SIGFLOOR = 20, 21, 22, 23
-PRM_LEN = 24
+P_ROBUST = 24                       # Cauchy scale c (in sigmas; 0 = plain least squares)
+PRM_LEN = 25
 
 # layout of the result array (f64)
 R_A = 0          # 21 upper-triangular entries of A, row-major (i <= j)
@@ -125,15 +130,54 @@ def point_weight(pI, o, R, n, prm: ti.template()) -> ti.f64:
 
 
 @ti.func
-def point_row(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), points: ti.template(),
-              prm: ti.template(), i: ti.i32, tmask: ti.i32, n_slots: ti.i32, R, t, o,
-              K: ti.template(), NB: ti.template()):
-    """(reason, H (6,), e, w, n, d) of point i; reason 0 = inlier, else 1..4 (see R_REJ)."""
-    pI = ti.Vector([ti.f64(points[i, 0]), ti.f64(points[i, 1]), ti.f64(points[i, 2])])
-    pG = R @ pI + t                                                     # 1. transform
+def resolve7(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti.i32):
+    """Pool indices (7,) of voxel k and its face neighbours in OFFSETS_7 order (-1 = absent)."""
+    pk = ti.Vector([-1] * 7, ti.i32)
+    for o in ti.static(range(7)):
+        pk[o] = find_voxel(tab, tmask, kx + OFFSETS_7[o][0], ky + OFFSETS_7[o][1], kz + OFFSETS_7[o][2])
+    return pk
+
+
+@ti.func
+def knn7_cached(pcount: ti.template(), ppts: ti.template(), pk, n_slots: ti.i32, voxel_size_m: ti.f64,
+                qx: ti.f64, qy: ti.f64, qz: ti.f64, kx: ti.i32, ky: ti.i32, kz: ti.i32,
+                max_d2: ti.f64, K: ti.template()):
+    """voxel_hash.knn_topk(NB=7) over already resolved pool indices pk: the same candidates in the
+    same order with the same box-gap pruning, hence the same result (checked by the parity tests).
+    Consecutive points of the voxel-sorted scan mostly share their voxel, so the 7 hash lookups
+    are done once per run of points instead of once per point."""
+    bd = ti.Vector([3e38] * K, ti.f32)
+    bi = ti.Vector([-1] * K, ti.i32)
+    fx, fy, fz = ti.f32(qx), ti.f32(qy), ti.f32(qz)
+    for o in ti.static(range(7)):
+        lim = ti.min(ti.f64(bd[K - 1]), max_d2)
+        pi = pk[o]
+        if pi >= 0 and box_gap2(qx, qy, qz, kx, ky, kz, voxel_size_m,
+                                OFFSETS_7[o][0], OFFSETS_7[o][1], OFFSETS_7[o][2]) <= lim:
+            base = pi * n_slots
+            for j in range(pcount[pi]):
+                dx = ppts[base + j, 0] - fx
+                dy = ppts[base + j, 1] - fy
+                dz = ppts[base + j, 2] - fz
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < bd[K - 1]:  # stable, branchless insertion (as voxel_hash.scan_voxel)
+                    idx = base + j
+                    for r in ti.static(range(K - 1, 0, -1)):
+                        up = bd[r - 1] > d2
+                        here = bd[r] > d2
+                        bd[r] = ti.select(up, bd[r - 1], ti.select(here, d2, bd[r]))
+                        bi[r] = ti.select(up, bi[r - 1], ti.select(here, idx, bi[r]))
+                    here0 = bd[0] > d2
+                    bd[0] = ti.select(here0, d2, bd[0])
+                    bi[0] = ti.select(here0, idx, bi[0])
+    return bd, bi
+
+
+@ti.func
+def point_row(ppts: ti.template(), prm: ti.template(), pI, pG, bd, bi, R, t, o, K: ti.template()):
+    """(reason, H (6,), e, w, n, d) of a point given its kNN (bd, bi); reason 0 = inlier, else
+    1..4 (see R_REJ)."""
     max_d2 = prm[P_MAXD2]
-    bd, bi = knn_topk(tab, pcount, ppts, tmask, n_slots, prm[P_VOXEL],
-                      pG[0], pG[1], pG[2], max_d2, K, NB)                # 2. kNN
     reason = 0
     e, w, d = ti.f64(ti.math.nan), ti.f64(0.0), ti.f64(0.0)
     n = ti.Vector([0.0, 0.0, 0.0], ti.f64)
@@ -160,6 +204,8 @@ def point_row(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), po
                 reason = 4
             else:
                 w = point_weight(pI, o, R, n, prm)                      # 5. eq. (15)
+                if prm[P_ROBUST] > 0.0:                                 # Cauchy IRLS weight
+                    w = w / (1.0 + e * e * w / (prm[P_ROBUST] * prm[P_ROBUST]))
                 hr = pI.cross(R.transpose() @ n)                        # 6. Appendix D
                 H = ti.Vector([hr[0], hr[1], hr[2], n[0], n[1], n[2]], ti.f64)
     return reason, H, e, w, n, d
@@ -192,12 +238,32 @@ def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
     """The fused pass over points (M, 3) at the pose in prm; sums into result (NSLOT,)."""
     m = points.shape[0]
     R, t, o = load_pose(prm)
+    vox = prm[P_VOXEL]
     ti.loop_config(block_dim=1)
     for c in range(n_chunks):
         acc = ti.Vector.zero(ti.f64, NSLOT)
+        pk = ti.Vector([-1] * 7, ti.i32)        # pool indices of the cached voxel's 7-set
+        ck = ti.Vector([0, 0, 0], ti.i32)
+        have = 0
         for i in range(c * chunk, ti.min(m, (c + 1) * chunk)):
-            reason, H, e, w, n, d = point_row(tab, pcount, ppts, points, prm, i, tmask, n_slots,
-                                              R, t, o, K, NB)
+            pI = ti.Vector([ti.f64(points[i, 0]), ti.f64(points[i, 1]), ti.f64(points[i, 2])])
+            pG = R @ pI + t                                                 # 1. transform
+            bd = ti.Vector([3e38] * K, ti.f32)
+            bi = ti.Vector([-1] * K, ti.i32)
+            if ti.static(NB == 7):                                          # 2. kNN
+                kx = ti.cast(ti.floor(pG[0] / vox), ti.i32)
+                ky = ti.cast(ti.floor(pG[1] / vox), ti.i32)
+                kz = ti.cast(ti.floor(pG[2] / vox), ti.i32)
+                if have == 0 or kx != ck[0] or ky != ck[1] or kz != ck[2]:
+                    pk = resolve7(tab, tmask, kx, ky, kz)
+                    ck = ti.Vector([kx, ky, kz], ti.i32)
+                    have = 1
+                bd, bi = knn7_cached(pcount, ppts, pk, n_slots, vox, pG[0], pG[1], pG[2], kx, ky, kz,
+                                     prm[P_MAXD2], K)
+            else:
+                bd, bi = knn_topk(tab, pcount, ppts, tmask, n_slots, vox, pG[0], pG[1], pG[2],
+                                  prm[P_MAXD2], K, NB)
+            reason, H, e, w, n, d = point_row(ppts, prm, pI, pG, bd, bi, R, t, o, K)
             if reason == 0:
                 for s in ti.static(range(21)):                          # 7. reduction
                     acc[R_A + s] += w * H[TRI[s][0]] * H[TRI[s][1]]

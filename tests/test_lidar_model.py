@@ -97,3 +97,31 @@ def test_iterated_update_recovers_perturbed_pose(scene):
     assert np.linalg.norm(err[3:6]) < 0.01 and np.linalg.norm(err[0:3]) < np.deg2rad(0.1)
     # the posterior pose is much tighter than the prior
     assert np.all(np.sqrt(np.diag(fs.P)[3:6]) < 0.05)
+
+
+def test_cauchy_weight_from_the_configured_iteration(scene):
+    """lidar.robust_from_iteration = 2: the first pass of a scan is plain least squares, the later
+    ones carry the Cauchy weight (smaller information for the same correspondences)."""
+    vmap, truth, pts_I = scene
+    x = truth.boxplus(np.r_[0.0, 0.0, 0.004, 0.01, -0.01, 0.0, np.zeros(15)])
+    base = vmap.params
+    plain = vmap.lidar_normal_equations(pts_I, x.R_GI, x.p_GI)
+    robust = vmap.lidar_normal_equations(pts_I, x.R_GI, x.p_GI, params=base.replace(robust_c=1.0))
+    assert np.trace(robust.A) < 0.9 * np.trace(plain.A)
+
+    class Spy:  # the map seen by the model, with robust params configured
+        params = base.replace(robust_c=1.0, robust_from_iteration=2)
+
+        def __init__(self):
+            self.seen = []
+
+        def lidar_normal_equations(self, p, R, t, **kw):
+            self.seen.append(kw.get("params", self.params).robust_c)
+            return vmap.lidar_normal_equations(p, R, t, **kw)
+
+    spy = Spy()
+    model = LidarPlaneModel(spy, pts_I, min_inliers=10, gate_m=0.5)
+    first, second = model.normal_equations(x), model.normal_equations(x)
+    assert spy.seen == [0.0, 1.0]
+    np.testing.assert_allclose(first.A, plain.A, rtol=1e-12)
+    np.testing.assert_allclose(second.A, robust.A, rtol=1e-12)

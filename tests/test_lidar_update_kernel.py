@@ -267,3 +267,58 @@ def test_empty_inputs(ti_cpu):
         assert ne.n_inliers == 0 and ne.rejected["few_neighbours"] == 3 and not ne.valid.any()
         with pytest.raises(ValueError, match="shape"):
             m.lidar_normal_equations(np.ones((10, 2), np.float32), np.eye(3), np.zeros(3))
+
+
+def test_cauchy_weight_parity_and_formula(scene):
+    """Cauchy IRLS weight w_c = w / (1 + e^2 w / c^2) (lidar.robust_cauchy_c): kernel = reference,
+    and both equal the formula applied to the plain pass's own weights and residuals."""
+    rng = np.random.default_rng(19)
+    R, p = scene["R"] @ exp_so3(rng.normal(0, 0.01, 3)), scene["p"] + rng.normal(0, 0.03, 3)
+    plain = scene["tmap"].lidar_normal_equations(scene["pts_I"], R, p, debug=True)
+    for c in (1.0, 2.5):
+        prm_c = scene["tmap"].params.replace(robust_c=c)
+        a = scene["tmap"].lidar_normal_equations(scene["pts_I"], R, p, debug=True, params=prm_c)
+        b = scene["nmap"].lidar_normal_equations(scene["pts_I"], R, p, debug=True, params=prm_c)
+        assert_parity(a, b)
+        v = plain.valid
+        np.testing.assert_array_equal(a.valid, v)
+        e, w = plain.residual_m[v], plain.weight[v]
+        np.testing.assert_allclose(a.weight[v], w / (1.0 + e * e * w / (c * c)), rtol=1e-12)
+        assert np.all(a.weight[v] <= w) and a.weight[v].sum() < w.sum()
+
+
+def test_cauchy_weight_resists_off_plane_outliers(scene):
+    """A tenth of the scan 0.15-0.3 m off its surfaces (inside the 0.5 m gate): plain least
+    squares is pulled away from the true pose, the Cauchy-weighted Gauss-Newton much less."""
+    rng = np.random.default_rng(20)
+    pts = scene["pts_I"].astype(np.float64).copy()
+    bad = rng.random(len(pts)) < 0.1
+    pts[bad] += rng.uniform(0.15, 0.3, (bad.sum(), 1)) * np.array([0.0, 0.0, 1.0]) @ scene["R"]
+    pts = pts.astype(np.float32)
+    err = {}
+    for c in (0.0, 1.0):
+        prm = scene["tmap"].params.replace(robust_c=c)
+        R, p = scene["R"], scene["p"].copy()
+        for _ in range(8):
+            ne = scene["tmap"].lidar_normal_equations(pts, R, p, params=prm)
+            dx = -np.linalg.solve(ne.A, ne.b)
+            R, p = R @ exp_so3(dx[:3]), p + dx[3:]
+        err[c] = np.linalg.norm(p - scene["p"])
+    assert err[0.0] > 5e-3                     # the outliers do bias plain least squares
+    assert err[1.0] < 0.3 * err[0.0], err
+
+
+def test_visit_order_only_changes_rounding(scene):
+    """The pass visits the points in map-voxel order at the first call's pose (cached per scan);
+    a scan first seen at another pose gives the same inliers and the same sums up to rounding."""
+    vmap = scene["tmap"]
+    R, p = scene["R"], scene["p"]
+    R_far = R @ exp_so3(np.array([0.0, 0.0, 1.3]))                # a very different first pose
+    vmap.lidar_normal_equations(scene["pts_I"][::-1].copy(), R, p)  # reset the order cache
+    a = vmap.lidar_normal_equations(scene["pts_I"], R, p)
+    vmap.lidar_normal_equations(scene["pts_I"][::-1].copy(), R, p)
+    vmap.lidar_normal_equations(scene["pts_I"], R_far, p + 1.0)
+    b = vmap.lidar_normal_equations(scene["pts_I"], R, p)         # cached order of R_far
+    assert a.n_inliers == b.n_inliers and a.rejected == b.rejected
+    np.testing.assert_allclose(b.A, a.A, rtol=1e-12, atol=1e-12 * np.abs(a.A).max())
+    np.testing.assert_allclose(b.b, a.b, rtol=1e-10, atol=1e-12 * np.abs(a.b).max())

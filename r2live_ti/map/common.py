@@ -59,6 +59,8 @@ class UpdateParams:
     range_noise_m: float
     bearing_noise_rad: float
     max_residual_m: float
+    robust_c: float = 0.0   # Cauchy scale in sigmas of eq. (15); 0 = plain least squares
+    robust_from_iteration: int = 1   # ESIKF iteration (1-based) from which LidarPlaneModel applies it
 
     @classmethod
     def from_config(cls, map_cfg: MapConfig, lidar_cfg: LidarConfig) -> "UpdateParams":
@@ -72,7 +74,9 @@ class UpdateParams:
                    max_eig_ratio=float(map_cfg.plane_max_eig_ratio),
                    range_noise_m=float(lidar_cfg.range_noise_m),
                    bearing_noise_rad=float(lidar_cfg.bearing_noise_rad),
-                   max_residual_m=float(lidar_cfg.max_residual_m))
+                   max_residual_m=float(lidar_cfg.max_residual_m),
+                   robust_c=float(lidar_cfg.robust_cauchy_c),
+                   robust_from_iteration=int(lidar_cfg.robust_from_iteration))
 
     def replace(self, **kw) -> "UpdateParams":
         return dataclasses.replace(self, **kw)

@@ -308,6 +308,8 @@ def point_to_plane_rows(vmap: NumpyVoxelMap, p_I: np.ndarray, R: np.ndarray, t: 
     reason[(reason == 0) & (np.abs(e) > prm.max_residual_m)] = 4
     # 5. noise, eq. (15): sigma^2 = F_p Sigma_n F_p^T, F_p = n^T R_GI, Sigma_n = range + bearing
     w = point_weights(p_I, o_I, R, n, prm)
+    if prm.robust_c > 0.0:  # Cauchy IRLS weight at the current iterate (same formula as the kernel)
+        w = w / (1.0 + e * e * w / (prm.robust_c * prm.robust_c))
     # 6. Jacobian row (Appendix D, right perturbation): [-n^T R [p_I]x, n^T] = [p_I x (R^T n), n]
     H = np.concatenate([np.cross(p_I, n @ R), n], axis=1)
     valid = reason == 0

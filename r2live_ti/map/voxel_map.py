@@ -4,7 +4,8 @@ The facade is the only owner of the map's device storage. It keeps points in vox
 `map.voxel_size_m` (up to `map.points_per_voxel` each, iVox-style fixed slots), answers kNN over the
 query's voxel and its 7 (or 27) neighbours, and runs the fused LiDAR pass that returns the
 point-to-plane normal equations of common.md (A = sum w H^T H, b = sum w H^T e, w = 1/sigma^2 of
-eq. 15) with one device round trip per call.
+eq. 15, times the Cauchy IRLS factor 1 / (1 + e^2 / (c sigma)^2) when lidar.robust_cauchy_c = c > 0)
+with one device round trip per call.
 
 Policies (identical in both backends, see map/common.py and kernels/voxel_hash.py):
 - Insertion downsamples: a point is skipped when it lies within `map.insert_min_dist_m` of a point
@@ -20,9 +21,12 @@ Policies (identical in both backends, see map/common.py and kernels/voxel_hash.p
   in pool order, no host round trip) when live + tombstones + batch would pass half its slots.
 - kNN ranks candidates by f32 squared distance (the points are f32), ties keep the earlier
   candidate (own voxel first, then the face neighbours -x, +x, -y, +y, -z, +z, then the rest).
-- The fused pass visits the points sorted by voxel (cached while the same scan is passed again,
-  as the ESIKF does on every iteration); this saves 15-30 % of the pass on the CPU. Sums are f64 partials
-  over fixed chunks, added in chunk order: repeatable bit for bit.
+- The fused pass visits the points sorted by their map voxel at the first call's pose (cached
+  while the same scan is passed again, as the ESIKF does on every iteration) and resolves a
+  voxel's 7-neighbourhood once per run of points in it (the sort saved 15-30 % of the pass on
+  the CPU, the cached neighbourhood ~12-15 % more: 13.8 -> 11.7 ms CPU for 20k points of a
+  yawed scan, one thread, loaded machine). Sums are f64 partials over fixed chunks, added in
+  chunk order: repeatable bit for bit.
 - Backends: Taichi cpu and cuda; vulkan needs a device with shaderFloat64; metal has no f64 and
   is not supported (use backend="numpy" there).
 """
@@ -309,6 +313,7 @@ class TaichiVoxelMap:
         a[lu.P_MINRATIO], a[lu.P_MAXRATIO] = prm.min_eig_ratio, prm.max_eig_ratio
         a[lu.P_SR2], a[lu.P_SB2] = prm.range_noise_m ** 2, prm.bearing_noise_rad ** 2
         a[lu.P_MAXRES], a[lu.P_SIGFLOOR] = prm.max_residual_m, SIGMA2_FLOOR_FRAC * prm.range_noise_m ** 2
+        a[lu.P_ROBUST] = prm.robust_c
         return a
 
     def lidar_normal_equations(self, points_I: np.ndarray, R_GI: np.ndarray, p_GI: np.ndarray, *,
@@ -326,7 +331,7 @@ class TaichiVoxelMap:
         if m == 0:
             return empty_normal_equations(0)
         n_chunks, chunk = self._chunks(m)
-        sorted_pts, perm = self._voxel_order(pts)
+        sorted_pts, perm = self._voxel_order(pts, R, t)
         dbg = np.full((m, lu.DBG_LEN), np.nan) if debug else self._dummy_dbg
         lu.lidar_pass(*self._table(), self._pcount, self._ppts, sorted_pts, self._fill_prm(R, t, o, prm),
                       self._partial, self._result, dbg, self._tmask, self.n_slots, n_chunks, chunk,
@@ -341,16 +346,20 @@ class TaichiVoxelMap:
             out.plane_d_m, out.weight = back[:, 5], back[:, 6]
         return out
 
-    def _voxel_order(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The points sorted by voxel key (memory locality: neighbouring queries share voxels,
-        which saves 15-30 % of the pass on the CPU) and the permutation. The ESIKF passes the
-        same scan on every iteration, so the order is cached while the points are unchanged
-        (checked by value, ~30 us for 20k points, against a private copy)."""
+    def _voxel_order(self, pts: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The points sorted by the map voxel they fall in at the pose (R, t) of the first call
+        (memory locality: neighbouring queries share voxels, and the pass resolves a voxel's
+        7-neighbourhood once per run of points in it) and the permutation. The ESIKF passes the
+        same scan on every iteration at poses a few cm apart, so the order is cached while the
+        points are unchanged (checked by value, ~30 us for 20k points, against a private copy).
+        The order only affects speed: the per-point results do not depend on it, and the sums
+        are over fixed chunks of the sorted points (repeatable for the same input)."""
         last = self._order_cache
         if (last is not None and last[0].shape == pts.shape
                 and np.array_equal(last[0], pts, equal_nan=True)):
             return last[1], last[2]
-        keys, _ = voxel_keys(pts, self.params.voxel_size_m)
+        with np.errstate(invalid="ignore", over="ignore"):
+            keys, _ = voxel_keys(pts.astype(np.float64) @ R.T + t, self.params.voxel_size_m)
         perm = np.argsort(pack_keys(keys), kind="stable")
         self._order_cache = (pts.copy(), np.ascontiguousarray(pts[perm]), perm)
         return self._order_cache[1], perm

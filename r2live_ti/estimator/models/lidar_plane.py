@@ -5,7 +5,10 @@ a plane (n, d) fitted to its k nearest map points gives e = n . p_G + d (eq. 12)
 
     H = [ -n^T R_GI [p_I]x , n^T ]   on [dr_GI, dp_GI]   (Appendix C),
 
-weighted by w = 1/sigma^2 (eq. 15). The association, plane fit and reduction to A = sum w H^T H,
+weighted by w = 1/sigma^2 (eq. 15), optionally times the Cauchy IRLS factor
+1 / (1 + e^2 / (c sigma)^2) (lidar.robust_cauchy_c; recomputed at every ESIKF iterate, so the
+iterated update is an M-estimate that down-weights wrong associations; lidar.robust_from_iteration
+keeps the first iterations plain). The association, plane fit and reduction to A = sum w H^T H,
 b = sum w H^T e run inside the injected map object (r2live_ti.map.VoxelMap, Taichi or its NumPy
 reference); this module only adapts its answer to `NormalEquations` and never imports Taichi.
 """
@@ -56,6 +59,15 @@ class LidarPlaneModel:
         self.last_raw = None
         self.too_few = False
 
+    def _pass_kw(self) -> dict:
+        """Pass options of this iteration: before the map's `robust_from_iteration` (1-based) the
+        Cauchy weight is off, so the first iterate from the IMU prior is plain least squares (a
+        prior a few sigma off would otherwise down-weight the correct correspondences too)."""
+        prm = self._kw.get("params", getattr(self.map, "params", None))
+        if prm is None or getattr(prm, "robust_c", 0.0) <= 0.0 or self.calls >= prm.robust_from_iteration:
+            return self._kw
+        return {**self._kw, "params": prm.replace(robust_c=0.0)}
+
     def normal_equations(self, state: NavState) -> NormalEquations | None:
         """One fused map pass at `state`'s pose (eq. 12-15); None when too few inliers.
 
@@ -64,7 +76,7 @@ class LidarPlaneModel:
         that eq. (15) leaves out.
         """
         self.calls += 1
-        raw = self.map.lidar_normal_equations(self.points_I, state.R_GI, state.p_GI, **self._kw)
+        raw = self.map.lidar_normal_equations(self.points_I, state.R_GI, state.p_GI, **self._pass_kw())
         self.last_raw = raw
         n = int(raw.n_inliers)
         if n < self.min_inliers:
