@@ -121,7 +121,8 @@ def report(mc: dict, args, m: dict, n_ok: int, wall_s: float, rmse: list[float])
                      f"{100 * r['above']:.0f} %", f"{100 * r['below']:.0f} %", fmt(r["first"]), fmt(r["last"]),
                      fmt(r.get("err_rms"), 3), fmt(r.get("sigma_rms"), 4)])
     cmd = (f"python3 benchmarks/bench_consistency.py --runs {args.runs} --duration {args.duration:g} "
-           f"--scenario {args.scenario} --lidar {args.lidar} --write docs/benchmarks.md")
+           f"--scenario {args.scenario} --lidar {args.lidar}" + (f" --set {' '.join(args.set)}" if args.set else "")
+           + " --write docs/benchmarks.md")
     return "\n".join([
         f"Machine: {machine_line(m)}.", "", f"Regenerate: `{cmd}`", "",
         f"{n_ok} Monte-Carlo runs ({args.scenario}, {args.duration:g} s, {args.lidar}, LIO, seeds "
@@ -142,6 +143,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lidar", default="avia")
     ap.add_argument("--seed0", type=int, default=100, help="first seed (seeds seed0 .. seed0+runs-1)")
     ap.add_argument("--write", type=Path, help="write the table into this markdown file's 'consistency' section")
+    ap.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config overrides (YAML values), e.g. filter.lidar_noise_scale=30")
     args = ap.parse_args(argv)
     m = machine()
     paths = [cached_recording(args.scenario, seed=args.seed0 + i, duration_s=args.duration, lidar=args.lidar)[0]
@@ -152,7 +155,7 @@ def main(argv=None) -> int:
     from r2live_ti.config import load_config  # noqa: PLC0415
     from r2live_ti.map import VoxelMap  # noqa: PLC0415
 
-    cfg = load_config(None)
+    cfg = _with_overrides(load_config(None), args.set)
     lidar_map = VoxelMap(cfg.map, cfg.lidar)
     per_run, rmse, t0 = [], [], time.perf_counter()
     for i, p in enumerate(paths):
@@ -168,6 +171,19 @@ def main(argv=None) -> int:
     if args.write:
         write_doc_section(args.write, "consistency", "## Consistency: Monte-Carlo NEES\n\n" + text)
     return 0
+
+
+def _with_overrides(cfg, items: list[str]):
+    """cfg with SECTION.KEY=VALUE overrides applied (values parsed as YAML)."""
+    import dataclasses  # noqa: PLC0415
+
+    import yaml  # noqa: PLC0415
+
+    for item in items:
+        key, _, val = item.partition("=")
+        sec, _, name = key.partition(".")
+        cfg = dataclasses.replace(cfg, **{sec: dataclasses.replace(getattr(cfg, sec), **{name: yaml.safe_load(val)})})
+    return cfg
 
 
 def _pos_err2(frames, gt_poses) -> np.ndarray:

@@ -196,3 +196,80 @@ def test_no_measurements_leaves_the_state_untouched():
     res = iterated_update(fs, [Empty()])
     assert not res.updated and fs.nav is x
     np.testing.assert_array_equal(fs.P, 0.5 * (P + P.T))
+
+
+# ---- restriction of a degenerate measurement to its observed subspace ------------------------------
+
+def _corridor_rows(rng, n=400, axial_noise=0.02, L=5.0):
+    """Point-to-plane rows of a corridor along x: wall/floor normals in y/z with a little fitted-
+    normal noise along x; rows H = [-n^T R [p]x, n^T] at R = I (common.md convention)."""
+    pts = np.c_[rng.uniform(-L, L, n), rng.choice([-1.5, 1.5], n), rng.uniform(-1.5, 1.5, n)]
+    nrm = np.zeros((n, 3))
+    wall = rng.random(n) < 0.5
+    nrm[wall, 1] = 1.0
+    nrm[~wall, 2] = 1.0
+    nrm[:, 0] += rng.normal(0.0, axial_noise, n)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    H = np.hstack([-np.einsum("ni,nij->nj", nrm, np.array([skew(p) for p in pts])), nrm])
+    return H
+
+
+def test_restrict_to_observed_drops_the_corridor_axis_exactly():
+    from r2live_ti.estimator.esikf import observability, restrict_to_observed
+
+    rng = np.random.default_rng(40)
+    H = _corridor_rows(rng)
+    w = 1.0 / 0.02 ** 2
+    e = rng.normal(0.0, 0.02, H.shape[0])
+    ne = NormalEquations(w * H.T @ H, w * H.T @ e, indices(["r_GI", "p_GI"]), H.shape[0], float(w * e @ e), "lidar")
+    obs = observability(ne, 0.02)
+    assert obs.n_dropped == 1 and obs.min_ratio < 0.02
+    assert abs(obs.dropped[0, 0]) > 0.99  # the dropped direction is translation along the axis (x)
+    out, _ = restrict_to_observed(ne, 0.02)
+    # explicit row projection: H' = H Pi, Pi removing the dropped position direction
+    U = np.r_[np.zeros(3), obs.dropped[:, 0]]
+    Hp = H @ (np.eye(6) - np.outer(U, U))
+    np.testing.assert_allclose(out.A, w * Hp.T @ Hp, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(out.b, w * Hp.T @ e, rtol=1e-9, atol=1e-9)
+    assert U @ out.A @ U < 1e-9 * np.abs(ne.A).max()  # no information left along the axis
+    np.testing.assert_allclose(out.A[:3, :3], ne.A[:3, :3], rtol=1e-6)  # rotation info unchanged
+    # a well-conditioned block is passed through untouched
+    Hw = rng.normal(size=(300, 6))
+    ne_w = NormalEquations(Hw.T @ Hw, Hw.T @ e[:300], ne.cols, 300, 1.0, "lidar")
+    out_w, obs_w = restrict_to_observed(ne_w, 0.02)
+    assert obs_w.n_dropped == 0 and out_w is ne_w
+
+
+def test_restricted_update_keeps_the_axis_and_the_bias_to_the_prior():
+    from r2live_ti.estimator.esikf import ObservedSubspaceModel
+
+    rng = np.random.default_rng(41)
+    x_hat = random_nav(rng)
+    x_hat = NavState(np.eye(3), x_hat.p_GI, x_hat.R_IC, x_hat.p_IC, x_hat.v_G, x_hat.b_g, x_hat.b_a, 1.0)
+    P = np.eye(DIM) * 1e-4
+    ipx, ibx = LAYOUT["p_GI"].start, LAYOUT["b_a"].start
+    P[ipx, ipx], P[ibx, ibx] = 4e-2, 1e-2
+    P[ipx, ibx] = P[ibx, ipx] = 1.8e-2            # axis position correlated with the x bias
+    H = _corridor_rows(rng)
+    w = 1.0 / 0.02 ** 2
+    e = np.full(H.shape[0], 0.0) + H[:, 3] * 0.5   # a spurious pull along the axis (slip of 0.5 m)
+
+    class Rows:
+        name = "lidar"
+
+        def normal_equations(self, x):
+            return NormalEquations(w * H.T @ H, w * H.T @ e, indices(["r_GI", "p_GI"]), H.shape[0],
+                                   float(w * e @ e), self.name)
+
+    free, held = FilterState(x_hat, P), FilterState(x_hat, P)
+    iterated_update(free, [Rows()], max_iterations=1)
+    model = ObservedSubspaceModel(Rows(), 0.02)
+    iterated_update(held, [model], max_iterations=1)
+    assert model.last_obs.n_dropped == 1
+    moved_free = abs(free.nav.b_a[0] - x_hat.b_a[0])
+    moved_held = abs(held.nav.b_a[0] - x_hat.b_a[0])
+    assert moved_free > 0.05                       # unrestricted: the slip drags the bias along
+    assert moved_held < 1e-2 * moved_free          # restricted: the bias (nearly) keeps its prior
+    assert abs(held.nav.p_GI[0] - x_hat.p_GI[0]) < 1e-2 * abs(free.nav.p_GI[0] - x_hat.p_GI[0])
+    assert held.P[ipx, ipx] > 0.99 * P[ipx, ipx]   # the axis keeps its prior variance
+    assert held.P[ipx + 1, ipx + 1] < 0.1 * P[ipx + 1, ipx + 1]  # the observed directions do update

@@ -291,3 +291,47 @@ def test_feed_dispatches_by_record_type_and_declines_ground_truth():
     assert est.feed(CameraFrame(7, np.zeros((4, 4), np.uint8)))
     assert not est.feed(PoseStamped(9, np.zeros(3), np.array([0, 0, 0, 1.0])))
     assert seen == [("imu", 5), ("image", 7)]
+
+
+@pytest.mark.slow
+def test_corridor_is_flagged_and_its_axis_left_to_the_prior(monkeypatch):
+    # the box room without end walls: walls, floor and ceiling constrain y and z, nothing x
+    import sys  # noqa: PLC0415
+
+    me = sys.modules[__name__]  # the module globals ray_box reads
+
+    monkeypatch.setattr(me, "ROOM_LO", np.array([-np.inf, -5.0, 0.0]))
+    monkeypatch.setattr(me, "ROOM_HI", np.array([np.inf, 6.0, 3.5]))
+    recs = records(6.0, seed=5)
+    _, ev = run(recs, small_cfg())
+    _, ev_free = run(recs, small_cfg(restrict_degenerate_update=False))
+    h = [e.health for e in ev if isinstance(e, FrameProcessed) and e.health.get("updated")]
+    h_free = [e.health for e in ev_free if isinstance(e, FrameProcessed) and e.health.get("updated")]
+    assert len(h) > 30
+    # relative degeneracy fires (the absolute threshold alone does not) and names the x axis
+    assert np.mean([x["degenerate"] for x in h]) > 0.9
+    assert np.mean([x["info_pos_eig"][0] < Config().filter.degenerate_min_info for x in h]) < 0.5
+    assert np.median([abs(x["degenerate_axis"][0]) for x in h]) > 0.95
+    assert all(x["update_restricted"] for x in h) and not any(x["update_restricted"] for x in h_free)
+    # restricted: the axis keeps growing uncertainty; unrestricted: it is (wrongly) held
+    std = np.array([x["pos_std_m"] for x in h])
+    std_free = np.array([x["pos_std_m"] for x in h_free])
+    assert std[-1, 0] > 5.0 * std[-1, 1] and std[-1, 0] > 3.0 * std_free[-1, 0]
+
+
+@pytest.mark.slow
+def test_gravity_alignment_recovers_the_bias_tilt():
+    # records() has b_a = [0.03, -0.02, 0.04]: the static initialiser folds its horizontal part into
+    # the roll/pitch of G (and the map); the aligner must find gravity in that tilted frame
+    recs = records(12.0, seed=1)
+    est, ev = run(recs, small_cfg(gravity_align_window_s=8.0, gravity_align_min_yaw_deg=60.0))
+    init = next(e for e in ev if isinstance(e, Initialized))
+    assert np.linalg.norm(init.accel_bias[:2]) < 0.005          # folded into the tilt at rest
+    out = est.gravity_alignment
+    assert out is not None and out.yaw_span_rad >= np.radians(60.0)
+    b_true = np.array([0.03, -0.02, 0.04])
+    np.testing.assert_allclose(out.accel_bias, b_true, atol=6e-3)
+    dg_expected = init.R_GI @ np.r_[b_true[:2], 0.0]              # horizontal gravity in the map frame
+    np.testing.assert_allclose(out.g_M[:2] - G[:2], dg_expected[:2], atol=6e-3)
+    assert abs(np.degrees(out.tilt_rad) - np.degrees(np.linalg.norm(b_true[:2]) / 9.81)) < 0.04
+    assert np.array_equal(est.prop.g_G, out.g_M)

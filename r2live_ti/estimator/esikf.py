@@ -134,6 +134,93 @@ def map_step(P: np.ndarray, h: np.ndarray, S: np.ndarray, A: np.ndarray, b: np.n
     return dx, M
 
 
+@dataclass(frozen=True)
+class Observability:
+    """Eigen-analysis of the position block of a measurement's information (see
+    `restrict_to_observed`): eigenvalues ascending (1/m^2), their ratio to the largest, and the
+    unit eigenvectors (columns, in the position subspace) that were dropped as unobserved."""
+
+    eigvals: np.ndarray        # (3,)
+    ratio: np.ndarray          # (3,)
+    dropped: np.ndarray        # (3, k) position directions dropped (k = 0: none)
+
+    @property
+    def n_dropped(self) -> int:
+        return int(self.dropped.shape[1])
+
+    @property
+    def min_ratio(self) -> float:
+        return float(self.ratio[0])
+
+
+def _position_slots(ne: NormalEquations) -> np.ndarray:
+    """Positions within ne.cols of the dp_GI entries (empty when the model does not see them)."""
+    pos = np.flatnonzero(np.isin(ne.cols, np.arange(LAYOUT["p_GI"].start, LAYOUT["p_GI"].stop)))
+    return pos if pos.size == 3 else np.zeros(0, np.intp)
+
+
+def observability(ne: NormalEquations, min_ratio: float) -> Observability:
+    """Eigenvalues of the position information A_pp and the directions below min_ratio * the
+    largest (relative degeneracy: scale-free, unlike an absolute eigenvalue threshold)."""
+    pos = _position_slots(ne)
+    if pos.size == 0:
+        return Observability(np.zeros(3), np.ones(3), np.zeros((3, 0)))
+    App = ne.A[np.ix_(pos, pos)]
+    lam, V = np.linalg.eigh(0.5 * (App + App.T))
+    ratio = np.clip(lam, 0.0, None) / max(float(lam[-1]), 1e-300)
+    return Observability(lam, ratio, V[:, ratio < min_ratio])
+
+
+def restrict_to_observed(ne: NormalEquations, min_ratio: float) -> tuple[NormalEquations, Observability]:
+    """Keep a measurement's information only in the position directions it observes well.
+
+    Our formulation (not in R2LIVE). With A_pp = U diag(lambda) U^T the position block of
+    A = sum H^T R^-1 H, a direction u_i with lambda_i < min_ratio * lambda_max (a corridor's axis)
+    is unobserved: what information there is along it comes from plane-fit noise and association
+    slip, not geometry, and frame after frame it pulls the state (through the cross-covariances,
+    velocity and the accelerometer bias) the same wrong way. Every Jacobian row is projected,
+    H' = H Pi with Pi = I - sum_i E_p u_i u_i^T E_p^T (E_p: the dp_GI columns), so
+
+        A' = Pi^T A Pi,     b' = Pi^T b                                  (restricted eq. 22)
+
+    and the update leaves the dropped directions to the prior, whose covariance keeps growing
+    there honestly; rotation and the other position directions are updated as before. Returns the
+    restricted normal equations (the same object when nothing is dropped) and the analysis.
+    """
+    obs = observability(ne, min_ratio)
+    if obs.n_dropped == 0:
+        return ne, obs
+    pos = _position_slots(ne)
+    U = np.zeros((ne.cols.size, obs.n_dropped))
+    U[pos, :] = obs.dropped
+    Pi = np.eye(ne.cols.size) - U @ U.T
+    A = Pi.T @ ne.A @ Pi
+    info = dict(ne.info, n_dropped=obs.n_dropped)
+    return NormalEquations(0.5 * (A + A.T), Pi.T @ ne.b, ne.cols, ne.n, ne.sq_sum, ne.name, info), obs
+
+
+class ObservedSubspaceModel:
+    """Wraps a MeasurementModel and restricts each of its normal equations to the position
+    directions it observes (`restrict_to_observed`); `last_obs` / `last_full` keep the analysis
+    and the unrestricted equations of the last call. restrict=False only analyses."""
+
+    def __init__(self, inner: MeasurementModel, min_ratio: float, restrict: bool = True):
+        self.inner = inner
+        self.name = inner.name
+        self.min_ratio = float(min_ratio)
+        self.restrict = bool(restrict)
+        self.last_obs: Observability | None = None
+        self.last_full: NormalEquations | None = None
+
+    def normal_equations(self, state: NavState) -> NormalEquations | None:
+        ne = self.inner.normal_equations(state)
+        if ne is None or ne.n == 0:
+            return ne
+        self.last_full = ne
+        out, self.last_obs = restrict_to_observed(ne, self.min_ratio)
+        return out if self.restrict else ne
+
+
 def iterated_update(fs: FilterState, models: Sequence[MeasurementModel], max_iterations: int = 4,
                     eps: float = 1e-3) -> UpdateResult:
     """Run the iterated update of Section IV-I on `fs` (mean and P are replaced on success)."""
@@ -178,4 +265,5 @@ def iterated_update(fs: FilterState, models: Sequence[MeasurementModel], max_ite
 
 
 __all__ = ["NormalEquations", "MeasurementModel", "UpdateResult", "prior_jacobian", "map_step",
-           "iterated_update"]
+           "iterated_update", "Observability", "observability", "restrict_to_observed",
+           "ObservedSubspaceModel"]
