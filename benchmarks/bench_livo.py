@@ -3,6 +3,7 @@
     python benchmarks/bench_livo.py                          # all cases, recordings cached in --cache
     python benchmarks/bench_livo.py --only tunnel demo       # a subset
     python benchmarks/bench_livo.py --cache /tmp/v3cache --json out.json
+    python benchmarks/bench_livo.py --extrinsic              # online extrinsic from 2 deg / 5 cm off
 
 Cases (name: scenario, seed, seconds, faults):
     tunnel          tunnel 1 35 s            (LiDAR-degenerate along the corridor axis)
@@ -10,6 +11,10 @@ Cases (name: scenario, seed, seconds, faults):
     demo            demo   3 14 s
     demo_camblock   demo   3 14 s  camera_block:6-11   (camera covered for 5 s)
     demo_lidarblock demo   3 14 s  lidar_block:6-9     (LiDAR blocked for 3 s)
+
+--extrinsic: the `aggressive` recording of tests/test_extrinsic_calibration.py (seed 5, 9 s) with
+T_IC perturbed by 2 deg and 5 cm, run with and without camera.anchor_landmarks (window off); prints
+the extrinsic error against time (the convergence curve) and the final error.
 
 Each recording runs twice through `r2live_ti.pipeline.run` (use_camera False / True). Prints a
 markdown accuracy table (ATE after SE(3) alignment, max error, frames, divergence flags) and the
@@ -34,10 +39,12 @@ CASES = {
     "demo": dict(scenario="demo", seed=3, duration_s=14.0, faults=""),
     "demo_camblock": dict(scenario="demo", seed=3, duration_s=14.0, faults="camera_block:6-11"),
     "demo_lidarblock": dict(scenario="demo", seed=3, duration_s=14.0, faults="lidar_block:6-9"),
+    "aggressive9": dict(scenario="aggressive", seed=5, duration_s=9.0, faults=""),
 }
 # file names shared with tests/test_livo_scenario.py's optional cache (R2LIVE_LIVO_CACHE)
 FILES = {"tunnel": "tunnel_s1_35.mcap", "tunnel20": "tunnel_s1_20.mcap", "demo": "demo_s3_14.mcap",
-         "demo_camblock": "demo_s3_14_camblock.mcap", "demo_lidarblock": "demo_s3_14_lidarblock.mcap"}
+         "demo_camblock": "demo_s3_14_camblock.mcap", "demo_lidarblock": "demo_s3_14_lidarblock.mcap",
+         "aggressive9": "aggressive_s5_9.mcap"}
 STAGES = ("track", "visible", "models", "landmarks", "propagate", "total")
 
 
@@ -99,17 +106,67 @@ def _f(x, d=3):
     return "-" if x is None else f"{x:.{d}f}"
 
 
+def extrinsic_curve(path: Path, anchor: bool, rot_deg: float = 2.0, pos_m: float = 0.05) -> list:
+    """(t_s, rot err deg, pos err m, rot std deg, pos std m) of the extrinsic at every image, T_IC
+    perturbed by rot_deg about a skew axis and pos_m (the perturbation of the extrinsic test)."""
+    from r2live_ti.config import Config, replace
+    from r2live_ti.estimator import Estimator
+    from r2live_ti.geometry import exp_so3, log_so3
+    from r2live_ti.io.sources import open_source
+    from r2live_ti.map import VoxelMap
+    from r2live_ti.pipeline import resolve_calibration
+
+    cfg = replace(Config(), window={"enabled": False}, camera={"anchor_landmarks": bool(anchor)})
+    src = open_source(path, io_config=cfg.io, roles=("imu", "lidar", "camera"))
+    calib = resolve_calibration(src.calibration(), cfg)
+    T = np.array(calib["T_IC"], float)
+    Tp = T.copy()
+    Tp[:3, :3] = T[:3, :3] @ exp_so3(np.deg2rad(rot_deg) * np.array([1.0, -1.0, 0.5]) / 1.5)
+    Tp[:3, 3] = T[:3, 3] + pos_m * np.array([1.0, 1.0, -1.0]) / np.sqrt(3.0)
+    calib["T_IC"] = Tp.tolist()
+    est = Estimator(cfg, calib, VoxelMap(cfg.map, cfg.lidar), camera=True)
+    rows = []
+
+    def on_event(ev):
+        if getattr(ev, "kind", None) == "camera":
+            n, P = est.state, est.covariance
+            rows.append((ev.stamp_s, float(np.degrees(np.linalg.norm(log_so3(T[:3, :3].T @ n.R_IC)))),
+                         float(np.linalg.norm(n.p_IC - T[:3, 3])), float(np.degrees(np.sqrt(np.trace(P[6:9, 6:9])))),
+                         float(np.sqrt(np.trace(P[9:12, 9:12])))))
+    est.subscribe(on_event)
+    for rec in src:
+        est.feed(rec)
+    est.finish()
+    src.close()
+    return rows
+
+
+def extrinsic_main(cache: Path) -> None:
+    path = recording("aggressive9", cache)
+    for anchor in (True, False):
+        rows = extrinsic_curve(path, anchor)
+        print(f"\n## Extrinsic from 2 deg / 5 cm off, aggressive seed 5 9 s, anchor_landmarks={anchor}\n")
+        step = max(1, len(rows) // 12)
+        print(table(["t s", "rot err deg", "pos err m", "rot std deg", "pos std m"],
+                    [[f"{r[0]:.2f}", f"{r[1]:.3f}", f"{r[2]:.4f}", f"{r[3]:.3f}", f"{r[4]:.4f}"]
+                     for r in rows[::step] + rows[-1:]]))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "r2live_livo_cache")
-    ap.add_argument("--only", nargs="*", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--only", nargs="*", default=[c for c in CASES if c != "aggressive9"], choices=list(CASES))
     ap.add_argument("--warmup", type=int, default=10, help="images skipped in the timing table")
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    ap.add_argument("--extrinsic", action="store_true", help="run the extrinsic convergence experiment only")
     args = ap.parse_args()
 
     from r2live_ti import runtime
     runtime.init(args.arch)
+    if args.extrinsic:
+        extrinsic_main(args.cache)
+        return
     rows, timing_tables, dump = [], [], {}
     for name in args.only:
         path = recording(name, args.cache)

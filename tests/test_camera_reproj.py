@@ -191,3 +191,51 @@ def test_camera_only_iterated_update_pulls_the_pose_back(extrinsic):
     assert res.nis_dof == 300
     # the posterior pose covariance shrinks
     assert np.trace(fs.marginal(("r_GI", "p_GI"))) < 0.1 * np.trace(P[np.ix_(pose, pose)])
+
+
+def anchored_setup(rng, cam, n=6):
+    """Landmarks anchored at pose xa (in its camera frame), seen from a different pose x."""
+    from r2live_ti.estimator.models.camera_reproj import LandmarkAnchors
+
+    xa = nav(rng)
+    P_G = landmarks_in_view(rng, cam, xa, n, depth=(3.0, 6.0))
+    p_I = (P_G - xa.p_GI) @ xa.R_GI
+    p_C = (p_I - xa.p_IC) @ xa.R_IC
+    anchors = LandmarkAnchors(np.repeat(xa.R_GI[None], n, 0), np.repeat(xa.p_GI[None], n, 0), p_C, np.ones(n, bool))
+    return xa, P_G, anchors
+
+
+def test_anchored_landmarks_jacobian_matches_central_differences():
+    from r2live_ti.estimator.models.camera_reproj import anchored_points
+
+    rng = np.random.default_rng(7)
+    cam = camera()
+    xa, P_G, anchors = anchored_setup(rng, cam)
+    np.testing.assert_allclose(anchored_points(anchors, xa.R_IC, xa.p_IC)[0], P_G, atol=1e-9)
+    # a second pose, rotated ~3 deg and moved 5 cm from the anchor, still seeing the landmarks
+    x = NavState(xa.R_GI @ exp_so3(np.array([0.03, -0.04, 0.02])), xa.p_GI + np.array([0.05, -0.03, 0.02]),
+                 xa.R_IC, xa.p_IC, xa.v_G, xa.b_g, xa.b_a, xa.t_s)
+    vis = visible(cam, x, P_G, cov_std_m=0.01)
+    model = CameraReprojModel(cam, vis, 1.0, huber_px=None, chi2_gate=None, anchors=anchors, min_features=1)
+    e, H, _, valid = model.linearize(x)
+    assert valid.all() and np.abs(e).max() < 1e-6          # the anchored landmarks reproject exactly
+
+    def f(s):
+        return model.linearize(s)[0].reshape(-1)
+    Hn = numerical_jacobian_manifold(f, x, plus12, dim=12, eps=1e-6)
+    np.testing.assert_allclose(H.reshape(-1, 12), Hn, rtol=1e-5, atol=1e-4 * np.abs(Hn).max())
+    assert np.abs(H[:, :, 6:]).max() > 1.0
+
+
+def test_anchored_landmarks_carry_no_extrinsic_information_at_the_anchor_pose():
+    """At the anchor pose the landmark moves with the extrinsic: the extrinsic columns vanish
+    (a landmark positioned with a wrong extrinsic cannot confirm it), unlike a fixed P_G."""
+    rng = np.random.default_rng(8)
+    cam = camera()
+    xa, P_G, anchors = anchored_setup(rng, cam)
+    vis = visible(cam, xa, P_G)
+    fixed = CameraReprojModel(cam, vis, 1.0, chi2_gate=None, min_features=1).linearize(xa)[1]
+    anch = CameraReprojModel(cam, vis, 1.0, chi2_gate=None, anchors=anchors, min_features=1).linearize(xa)[1]
+    assert np.abs(fixed[:, :, 6:]).max() > 1.0
+    np.testing.assert_allclose(anch[:, :, 6:], 0.0, atol=1e-8 * np.abs(fixed).max())
+    np.testing.assert_allclose(anch[:, :, :6], fixed[:, :, :6])   # the pose columns are unchanged

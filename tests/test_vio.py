@@ -147,3 +147,77 @@ def test_image_time_applies_the_camera_time_offset(recording):
     t0 = recording["t0_ns"]
     assert vfe.image_time_s(f, t0) == pytest.approx((f.stamp_ns - t0) * 1e-9 - 0.012, abs=1e-12)
     assert VisualFrontEnd(Config(), recording["cal"]).image_time_s(f, t0) == pytest.approx((f.stamp_ns - t0) * 1e-9)
+
+
+def test_stereo_depth_lookup_on_a_fronto_parallel_plane():
+    """Fast: a textured plane 2 m ahead seen by two cameras 10 cm apart (the right image is the
+    left one shifted by the 20 px disparity): stereo depths along the rays; None for other poses."""
+    import cv2
+
+    from r2live_ti.estimator.vio import StereoDepthLookup
+    from r2live_ti.estimator.vision.camera_model import CameraModel
+    from r2live_ti.estimator.vision.tracker import FeatureTracker
+
+    cam = CameraModel(640, 480, 400.0, 400.0, 319.5, 239.5)
+    rng = np.random.default_rng(0)
+    left = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 2.0)
+    left = cv2.normalize(left, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    right = np.roll(left, -20, axis=1)                  # u_r = u_l - f b / Z = u_l - 20
+    T_r = np.eye(4)
+    T_r[0, 3] = 0.1
+    look = StereoDepthLookup(cam, cam, np.eye(4), T_r)
+    tf = FeatureTracker(cam, Config().camera).track(0.0, left)
+    keep = (tf.px[:, 0] > 50) & (tf.px[:, 0] < 600)
+    assert keep.sum() > 50
+    look.add_image(right, 0.0)
+    look.add_image(np.zeros_like(right), 1.0)           # another time: not used for the frame at 0 s
+    R_GC, p_GC = exp_so3(np.array([0.1, -0.2, 0.3])), np.array([1.0, 2.0, 3.0])
+    n = look.prepare_frame(tf, left, R_GC, p_GC)
+    assert n >= 0.9 * keep.sum()
+    got, expect = [], []
+    for k in np.flatnonzero(keep):
+        ray = np.array([tf.xy[k, 0], tf.xy[k, 1], 1.0])
+        d = look(p_GC, R_GC @ (ray / np.linalg.norm(ray)))
+        if d is not None:
+            got.append(d)
+            expect.append(2.0 * np.linalg.norm(ray))
+    assert len(got) >= 0.9 * keep.sum()
+    np.testing.assert_allclose(got, expect, rtol=0.03)
+    ray = np.array([tf.xy[0, 0], tf.xy[0, 1], 1.0])
+    assert look(p_GC + 0.5, R_GC @ (ray / np.linalg.norm(ray))) is None       # prepared for another pose
+    assert look(p_GC, R_GC @ np.array([0.3, 0.3, 1.0]) / np.linalg.norm([0.3, 0.3, 1.0])) is None  # no feature
+    assert StereoDepthLookup(cam, cam, np.eye(4), T_r).prepare_frame(tf, left, R_GC, p_GC) == 0  # no right image
+
+
+def test_estimator_initialize_starts_from_the_given_state():
+    """Fast: initialize() starts the filter at a given state (no static initialisation): at rest,
+    fed the IMU readings of that state, it stays there; misuse raises InitializationError."""
+    from r2live_ti.errors import InitializationError
+    from r2live_ti.estimator import Estimator
+    from r2live_ti.estimator.estimator import Initialized
+    from r2live_ti.types import ImuSample
+
+    R = exp_so3(np.array([0.2, -0.1, 1.0]))
+    p = np.array([3.0, -2.0, 1.5])
+    nav0 = NavState(R, p, np.eye(3), np.zeros(3), np.zeros(3), np.array([0.01, 0.0, -0.02]), np.zeros(3))
+    est = Estimator(Config(), {}, None, camera=False)
+    events = []
+    est.subscribe(events.append)
+    with pytest.raises(InitializationError):
+        est.initialize(nav0)                           # no time reference yet
+    with pytest.raises(InitializationError):
+        est.initialize(nav0, np.ones((3, 3)), stamp_ns=10**9)
+    est.initialize(nav0, stamp_ns=10**9)
+    assert est.initialized and isinstance(events[-1], Initialized) and est.state.t_s == 0.0
+    assert est.covariance.shape == (21, 21) and np.all(np.diag(est.covariance) >= 0.0)
+    with pytest.raises(InitializationError):
+        est.initialize(nav0, stamp_ns=10**9)
+    f = R.T @ np.array([0.0, 0.0, Config().imu.gravity_m_s2])     # specific force at rest
+    for k in range(0, 201):                                         # 1 s at 200 Hz from 5 ms before the start
+        est.feed(ImuSample(10**9 - 5_000_000 + k * 5_000_000, nav0.b_g.copy(), f))
+    s = est.state
+    assert s.t_s == pytest.approx(0.995, abs=1e-9)
+    np.testing.assert_allclose(s.p_GI, p, atol=1e-6)
+    np.testing.assert_allclose(s.v_G, 0.0, atol=1e-6)
+    assert np.linalg.norm(log_so3(R.T @ s.R_GI)) < 1e-6
+    assert est.prop.counters.out_of_order == 0

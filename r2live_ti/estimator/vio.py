@@ -29,10 +29,10 @@ from ..config import Config
 from ..errors import CalibrationError
 from ..types import CameraFrame
 from .esikf import MeasurementModel, UpdateResult
-from .models.camera_reproj import CHI2_95_2DOF, CameraReprojModel
-from .state import NavState
+from .models.camera_reproj import CHI2_95_2DOF, CameraReprojModel, LandmarkAnchors
+from .state import NavState, indices
 from .vision.camera_model import CameraModel
-from .vision.landmarks import DepthLookup, LandmarkManager, LandmarkUpdate
+from .vision.landmarks import DepthLookup, LandmarkManager, LandmarkUpdate, VisibleLandmarks
 from .vision.tracker import FeatureTracker, TrackFrame, to_gray
 
 log = logging.getLogger(__name__)
@@ -96,6 +96,11 @@ class VisualFrontEnd:
         self.health: dict = {}
         self.last_model: CameraReprojModel | None = None
         self.last_landmark_update: LandmarkUpdate | None = None
+        # landmark id -> (P_G it was anchored at, R_GI, p_GI, p_C in the anchor camera, 3x3 pose cov)
+        self._anchors: dict[int, tuple] = {}
+        self._prior_cov: np.ndarray | None = None
+        self._gray: np.ndarray | None = None
+        self._last_kf_index = -10**9
 
     # 1. time and tracking ---------------------------------------------------------------------
     def image_time_s(self, frame: CameraFrame, t0_ns: int = 0) -> float:
@@ -105,7 +110,8 @@ class VisualFrontEnd:
     def prepare(self, frame: CameraFrame, stamp_s: float, R_prev_cur: np.ndarray | None = None) -> TrackFrame:
         """KLT-track `frame` taken at stamp_s (s); R_prev_cur optionally predicts the rotation."""
         t0 = time.perf_counter()
-        tf = self.tracker.track(float(stamp_s), to_gray(frame.image, frame.encoding), R_prev_cur)
+        self._gray = to_gray(frame.image, frame.encoding)
+        tf = self.tracker.track(float(stamp_s), self._gray, R_prev_cur)
         self.timings_ms = {"track": (time.perf_counter() - t0) * 1e3}
         self.health = {"n_tracked": int(len(tf)), "n_landmarks": len(self.landmarks), "n_visible": 0,
                        "n_used": 0, "n_gated": 0, "nis": float("nan"), "nis_dof": 0,
@@ -117,8 +123,10 @@ class VisualFrontEnd:
     def models(self, tf: TrackFrame, nav: NavState, prior_cov: np.ndarray | None = None) -> list[MeasurementModel]:
         """The camera model over the landmarks visible in `tf` ([] when fewer than min_features).
 
-        prior_cov: the 21x21 prior P (FilterState.P) for the innovation chi-square gate."""
+        prior_cov: the 21x21 prior P (FilterState.P) for the innovation chi-square gate (and the
+        anchor-pose covariance of the landmarks positioned at this image, camera.landmark_pose_cov)."""
         t0 = time.perf_counter()
+        self._prior_cov = None if prior_cov is None else np.asarray(prior_cov, np.float64)
         vis = self.landmarks.visible(tf)
         t1 = time.perf_counter()
         self.timings_ms["visible"] = (t1 - t0) * 1e3
@@ -127,9 +135,10 @@ class VisualFrontEnd:
             self.timings_ms["models"] = 0.0
             return []
         cc = self.cfg
+        vis, anchors = self._anchored(vis)
         model = CameraReprojModel(self.camera, vis, cc.camera.pixel_noise_px, huber_px=cc.window.huber_px,
                                   chi2_gate=self.chi2_gate, estimate_extrinsic=cc.filter.estimate_extrinsic,
-                                  prior_cov=prior_cov, min_features=self.min_features)
+                                  prior_cov=prior_cov, min_features=self.min_features, anchors=anchors)
         self.last_model = model
         self.timings_ms["models"] = (time.perf_counter() - t1) * 1e3
         return [model]
@@ -143,12 +152,65 @@ class VisualFrontEnd:
             self.health.update(n_used=self.last_model.n_used, n_gated=self.last_model.n_gated)
         t0 = time.perf_counter()
         R_GC, p_GC = camera_pose(nav)
+        if hasattr(self.depth_lookup, "prepare_frame"):       # stereo depth (StereoDepthLookup)
+            if (not tf.is_keyframe and self.health.get("n_visible", 0) < max(self.min_features, len(tf) // 2)
+                    and self.landmarks._frame_index + 1 - self._last_kf_index >= 3):
+                tf = dataclasses.replace(tf, is_keyframe=True)   # place new tracks now, not after parallax
+            if tf.is_keyframe and self._gray is not None:
+                self.depth_lookup.prepare_frame(tf, self._gray, R_GC, p_GC)
         upd = self.landmarks.add_frame(tf, R_GC, p_GC, self.depth_lookup)
+        if upd.is_keyframe:
+            self._last_kf_index = upd.frame_index
+        self._update_anchors(tf, nav)
         self.timings_ms["landmarks"] = (time.perf_counter() - t0) * 1e3
         self.health.update(n_landmarks=int(upd.landmarks), triangulated=int(upd.triangulated),
                            depth_prior=int(upd.depth_prior))
         self.last_landmark_update = upd
         return upd
+
+    def _update_anchors(self, tf: TrackFrame, nav: NavState) -> None:
+        """Anchor the landmarks positioned (or re-positioned) at this image to its camera frame and
+        IMU pose (see models.camera_reproj: the landmark then follows the online extrinsic)."""
+        lms = self.landmarks.landmarks
+        new = [(int(i), lm.P_G) for i in tf.ids if (lm := lms.get(int(i))) is not None and lm.P_G is not None
+               and ((a := self._anchors.get(int(i))) is None or a[0] is not lm.P_G)]
+        if new:
+            P = np.array([q for _, q in new])
+            p_I = (P - nav.p_GI) @ nav.R_GI                              # R_GI^T (P_G - p_GI)
+            p_C = (p_I - nav.p_IC) @ nav.R_IC                            # R_IC^T (p_I - p_IC)
+            cov = self._anchor_pose_cov(nav, p_I)
+            for k, (i, q) in enumerate(new):
+                self._anchors[i] = (q, nav.R_GI, nav.p_GI, p_C[k], cov[k])
+        if len(self._anchors) > 2 * len(lms) + 256:                      # drop anchors of dead landmarks
+            self._anchors = {i: a for i, a in self._anchors.items() if i in lms}
+
+    def _anchor_pose_cov(self, nav: NavState, p_I: np.ndarray) -> np.ndarray:
+        """(N, 3, 3) covariance of P_G from the anchor IMU pose: J P_pose J^T, J = [-R_GI [p_I]x, I]."""
+        n = p_I.shape[0]
+        if self._prior_cov is None or not self.cfg.camera.landmark_pose_cov:
+            return np.zeros((n, 3, 3))
+        cols = indices(("r_GI", "p_GI"))
+        P6 = self._prior_cov[np.ix_(cols, cols)]
+        S = np.zeros((n, 3, 3))
+        S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -p_I[:, 2], p_I[:, 1], -p_I[:, 0]
+        S = S - np.transpose(S, (0, 2, 1))
+        J = np.concatenate([-(nav.R_GI @ S), np.broadcast_to(np.eye(3), (n, 3, 3))], axis=2)
+        return J @ P6 @ np.transpose(J, (0, 2, 1))
+
+    def _anchored(self, vis: VisibleLandmarks) -> tuple[VisibleLandmarks, LandmarkAnchors | None]:
+        """The visible landmarks with their anchor-pose covariance added, and their anchors."""
+        n = len(vis)
+        R, p, pc = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.zeros((n, 3))
+        valid, add = np.zeros(n, bool), np.zeros((n, 3, 3))
+        for k, i in enumerate(vis.ids):
+            a = self._anchors.get(int(i))
+            if a is not None and a[0] is self.landmarks.landmarks[int(i)].P_G:
+                R[k], p[k], pc[k], add[k], valid[k] = a[1], a[2], a[3], a[4], True
+        if self.cfg.camera.landmark_pose_cov and valid.any():
+            vis = dataclasses.replace(vis, cov_G=np.where(np.isfinite(vis.cov_G), vis.cov_G, 0.0) + add)
+        if not (self.cfg.camera.anchor_landmarks and self.cfg.filter.estimate_extrinsic and valid.any()):
+            return vis, None
+        return vis, LandmarkAnchors(R, p, pc, valid)
 
     def event(self, tf: TrackFrame, frame: CameraFrame) -> ImageProcessed:
         """The ImageProcessed event of this image."""
@@ -273,7 +335,94 @@ class LidarDepthLookup:
         return float(z0 / u_C[2])
 
 
-__all__ = ["VisualFrontEnd", "ImageProcessed", "LidarDepthLookup", "camera_pose", "to_rgb"]
+class StereoDepthLookup:
+    """Depth of new landmarks from a second calibrated camera (stereo, e.g. EuRoC cam1 beside cam0).
+
+    `add_image(image, stamp_s, encoding)` keeps the second camera's recent images (time base of the
+    first camera's `VisualFrontEnd.image_time_s`). At each keyframe the front end calls
+    `prepare_frame(tf, gray_left, R_GC, p_GC)`: the keyframe's features are KLT-matched into the
+    right image of the same time (forward-backward check), kept when within `max_epipolar_px` of
+    their epipolar line, and triangulated from the two rays (midpoint); depths whose stereo
+    standard deviation d^2 sigma / (f b) exceeds `max_depth_std_m` are dropped. Calling the lookup
+    with (ray_origin_G, unit ray_dir_G) of one of those features returns its distance along the ray
+    (m), else None. Matches `vision.landmarks.DepthLookup`.
+
+    camera_left / camera_right: CameraModel; T_IC_left / T_IC_right: 4x4 camera-in-IMU extrinsics.
+    """
+
+    def __init__(self, camera_left: CameraModel, camera_right: CameraModel, T_IC_left, T_IC_right, *,
+                 keep: int = 4, max_epipolar_px: float = 2.0, fb_max_err_px: float = 1.0,
+                 max_depth_std_m: float = 0.3, pixel_noise_px: float = 1.0, window_px: int = 21, levels: int = 3):
+        T_lr = np.linalg.inv(np.asarray(T_IC_left, np.float64)) @ np.asarray(T_IC_right, np.float64)
+        self.R_lr, self.t_lr = T_lr[:3, :3], T_lr[:3, 3]              # x_left = R_lr x_right + t_lr
+        self.baseline_m = float(np.linalg.norm(self.t_lr))
+        if self.baseline_m < 1e-3:
+            raise CalibrationError("stereo depth needs two cameras at least 1 mm apart (check T_IC of both cameras)")
+        self.left, self.right = camera_left, camera_right
+        self.keep, self.max_epipolar_px, self.fb_max_err_px = int(keep), float(max_epipolar_px), float(fb_max_err_px)
+        self.max_depth_std_m, self.pixel_noise_px = float(max_depth_std_m), float(pixel_noise_px)
+        self._lk = dict(winSize=(int(window_px), int(window_px)), maxLevel=int(levels))
+        self._images: list[tuple[float, np.ndarray]] = []
+        self._pose: tuple[np.ndarray, np.ndarray] | None = None
+        self._xy = np.zeros((0, 2))
+        self._depth = np.zeros(0)
+        self.last_counts: dict = {}
+
+    def add_image(self, image: np.ndarray, stamp_s: float, encoding: str = "mono8") -> None:
+        self._images.append((float(stamp_s), to_gray(image, encoding)))
+        del self._images[:-self.keep]
+
+    def prepare_frame(self, tf: TrackFrame, gray_left: np.ndarray, R_GC: np.ndarray, p_GC: np.ndarray) -> int:
+        """Stereo depths of the features of keyframe `tf` (camera pose R_GC, p_GC); returns how many."""
+        import cv2  # noqa: PLC0415
+
+        self._pose, self._xy, self._depth = (np.asarray(R_GC, np.float64), np.asarray(p_GC, np.float64)), \
+            np.zeros((0, 2)), np.zeros(0)
+        right = [im for t, im in self._images if abs(t - tf.stamp_s) < 1e-3]
+        if not right or len(tf) == 0:
+            self.last_counts = {"matched": 0}
+            return 0
+        # 1. KLT left -> right and back
+        p0 = tf.px.astype(np.float32).reshape(-1, 1, 2)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(gray_left, right[-1], p0, None, **self._lk)
+        pb, st2, _ = cv2.calcOpticalFlowPyrLK(right[-1], gray_left, p1, None, **self._lk)
+        ok = (st[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm((pb - p0)[:, 0], axis=1) < self.fb_max_err_px)
+        px1 = p1[:, 0].astype(np.float64)
+        ok &= self.right.in_image(px1)
+        # 2. rays in the left camera frame, epipolar distance, midpoint triangulation
+        xy0, xy1 = tf.xy, self.right.pixel_to_normalized(px1)
+        r0 = np.column_stack([xy0, np.ones(len(tf))])
+        r1 = np.column_stack([xy1, np.ones(len(tf))]) @ self.R_lr.T                    # right rays in left
+        n = np.cross(r1, self.t_lr)                                                    # epipolar plane normal
+        epi = np.abs(np.sum(r0 * n, axis=1)) / np.maximum(np.linalg.norm(n, axis=1) * np.linalg.norm(r0, axis=1), 1e-12)
+        ok &= epi * self.left.focal_px < self.max_epipolar_px
+        a, b, c = np.sum(r0 * r0, 1), np.sum(r0 * r1, 1), np.sum(r1 * r1, 1)
+        d, e = np.sum(r0 * self.t_lr, 1), np.sum(r1 * self.t_lr, 1)
+        den = a * c - b * b
+        s0 = np.where(den > 1e-12, (d * c - b * e) / np.where(den > 1e-12, den, 1.0), np.nan)   # left ray scale
+        z = s0                                                                         # r0 has z = 1: depth
+        std = z * z * self.pixel_noise_px / (self.left.focal_px * self.baseline_m)
+        ok &= np.isfinite(z) & (z > 0.1) & (std <= self.max_depth_std_m)
+        self._xy, self._depth = xy0[ok].copy(), (z * np.linalg.norm(r0, axis=1))[ok]   # distance along the ray
+        self.last_counts = {"features": int(len(tf)), "matched": int(ok.sum())}
+        return int(ok.sum())
+
+    def __call__(self, ray_origin_G: np.ndarray, ray_dir_G: np.ndarray) -> float | None:
+        if self._pose is None or self._depth.size == 0:
+            return None
+        R_GC, p_GC = self._pose
+        if np.linalg.norm(np.asarray(ray_origin_G) - p_GC) > 1e-6:       # prepared for another pose
+            return None
+        u_C = R_GC.T @ np.asarray(ray_dir_G, np.float64)
+        if u_C[2] <= 1e-6:
+            return None
+        k = int(np.argmin(np.sum((self._xy - u_C[:2] / u_C[2]) ** 2, axis=1)))
+        if np.sum((self._xy[k] - u_C[:2] / u_C[2]) ** 2) > 1e-12:
+            return None
+        return float(self._depth[k])
+
+
+__all__ = ["VisualFrontEnd", "ImageProcessed", "LidarDepthLookup", "StereoDepthLookup", "camera_pose", "to_rgb"]
 
 
 class CameraUpdateHandler:
@@ -284,12 +433,25 @@ class CameraUpdateHandler:
     of the visible landmarks through `esikf.iterated_update`, then triangulation of new landmarks
     at the updated pose. It keeps the last image and camera pose so the LiDAR map points inserted
     next can be coloured (`colour`).
+
+    Sliding window (R2LIVE Section V; window_worker.WindowIntegration, when window.enabled and the
+    window modules are present): every consumed IMU sample arrives through `on_imu` (the
+    estimator's hook); each keyframe is snapshot after its update; the newest finished window
+    result (landmarks, extrinsic, t_d) is applied at the START of the next camera update, never
+    during one; `finish(fs)` (Estimator.finish) drains the worker. imu_config: the recording's IMU
+    noise model (Estimator.imu_cfg) for the preintegration; defaults to config.imu.
     """
 
-    def __init__(self, frontend: VisualFrontEnd, config: Config, emit=None):
+    def __init__(self, frontend: VisualFrontEnd, config: Config, emit=None, imu_config=None):
         self.vio = frontend
         self.cfg = config
         self.emit = emit
+        self.imu_cfg = imu_config or config.imu
+        self.td0_s = float(frontend.time_offset_s)
+        self._window_on = bool(config.window.enabled)
+        self.window = None                        # WindowIntegration, created at the first image
+        self._td_used: dict[int, float] = {}      # frame stamp ns -> t_d its exposure time used
+        self._last_imu = None                     # (t_s, ImuSample) before the window exists
         self._last_R_GC: np.ndarray | None = None
         self._last_image: tuple[np.ndarray, str, NavState] | None = None
         # LiDAR depth prior for new landmarks, fed by the map points passed to `colour` (unless the
@@ -300,14 +462,67 @@ class CameraUpdateHandler:
     def max_delay_s(self) -> float:
         """How late an image may arrive after its exposure time: the camera time offset plus two IMU
         periods (an image stamped with the same time as an IMU sample may come after it)."""
-        return max(0.0, float(self.vio.time_offset_s)) + 2.0 / float(self.cfg.imu.rate_hz)
+        margin = float(self.cfg.window.time_offset_max_change_s) if (
+            self._window_on and self.cfg.window.estimate_time_offset) else 0.0
+        return max(0.0, float(self.vio.time_offset_s) + margin) + 2.0 / float(self.cfg.imu.rate_hz)
+
+    @property
+    def time_offset_s(self) -> float:
+        """The camera time offset in use (s; the window's estimate once it has one)."""
+        return float(self.vio.time_offset_s)
 
     def image_stamp_ns(self, frame: CameraFrame) -> int:
-        return int(frame.stamp_ns - round(float(self.vio.time_offset_s) * 1e9))
+        td = float(self.vio.time_offset_s)
+        if self.window is not None:
+            self._td_used[int(frame.stamp_ns)] = td
+        return int(frame.stamp_ns - round(td * 1e9))
+
+    def on_imu(self, t_s: float, sample) -> None:
+        """Every IMU sample the estimator consumes (after the work stamped before it)."""
+        if self.window is not None:
+            self.window.on_imu(t_s, sample.gyro_rad_s, sample.accel_m_s2)
+        else:
+            self._last_imu = (t_s, sample)
+
+    def finish(self, fs=None) -> None:
+        """End of data: snapshot keyframes still waiting, drain the window worker, apply its result."""
+        if self.window is not None:
+            self.window.close(fs, self.vio if fs is not None else None)
+
+    def _window_start(self, fs) -> tuple[dict, dict]:
+        """Create the window at the first image; apply its newest finished result."""
+        if self.window is None and self._window_on:
+            from .window_worker import WindowIntegration  # noqa: PLC0415
+
+            self.window = WindowIntegration.create(self.cfg, self.vio.camera, fs.nav.R_IC, fs.nav.p_IC,
+                                                   self.td0_s, self.imu_cfg)
+            self._window_on = self.window is not None
+            if self.window is not None and self._last_imu is not None:
+                t, s = self._last_imu
+                self.window.seed_imu(t, s.gyro_rad_s, s.accel_m_s2)
+        return self.window.apply(fs, self.vio) if self.window is not None else ({}, {})
+
+    def _window_keyframe(self, fs, tf: TrackFrame, td_used_s: float) -> None:
+        """Hand a keyframe (registered in the LandmarkManager window) to the sliding window."""
+        upd = self.vio.last_landmark_update
+        if self.window is None or upd is None or not upd.is_keyframe or not len(tf):
+            return
+        lmm = self.vio.landmarks
+        seen = np.unique(np.concatenate([kf.ids for kf in lmm.window])) if lmm.window else np.zeros(0, np.int64)
+        lms = {int(i): (lm.P_G.copy(), lm.cov_G.copy(), lm.status == "depth_prior") for i in seen
+               if (lm := lmm.landmarks.get(int(i))) is not None and lm.P_G is not None
+               and lm.status in ("triangulated", "depth_prior")}   # LiDAR-depth landmarks: full prior
+        self.window.on_keyframe(fs, tf, upd.frame_index, td_used_s, lms)
 
     def update(self, fs, frame: CameraFrame, t_s: float) -> tuple[dict, dict]:
         from .esikf import iterated_update  # noqa: PLC0415 - avoids an import cycle at module load
 
+        t_w = time.perf_counter()
+        w_timings, w_health = self._window_start(fs)          # 0. window result, before this update
+        td_used = self._td_used.pop(int(frame.stamp_ns), float(self.vio.time_offset_s))
+        if len(self._td_used) > 256:                           # images dropped as late never come back
+            self._td_used = {k: v for k, v in self._td_used.items() if k > int(frame.stamp_ns)}
+        w_ms = (time.perf_counter() - t_w) * 1e3
         nav = fs.nav
         R_GC = nav.R_GI @ nav.R_IC
         R_prev_cur = None if self._last_R_GC is None else self._last_R_GC.T @ R_GC
@@ -328,6 +543,9 @@ class CameraUpdateHandler:
             else:
                 self.vio.depth_lookup = None
         self.vio.after_update(tf, fs.nav, res)
+        t_w = time.perf_counter()
+        self._window_keyframe(fs, tf, td_used)
+        w_ms += (time.perf_counter() - t_w) * 1e3
         self._last_R_GC = fs.nav.R_GI @ fs.nav.R_IC
         self._last_image = (np.asarray(frame.image), frame.encoding, fs.nav)
         if self.emit is not None:
@@ -335,7 +553,11 @@ class CameraUpdateHandler:
         health = dict(self.vio.health)
         if res is not None:
             health.update(iterations=res.iterations, converged=res.converged, updated=res.updated)
-        return dict(self.vio.timings_ms), health
+        health.update(w_health)
+        timings = dict(self.vio.timings_ms)
+        if self.window is not None:
+            timings.update(w_timings, window=w_ms)   # window: this update's own window work (ms)
+        return timings, health
 
     def colour(self, points_G: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """(rgb (N,3) uint8, mask) for map points seen in the last image, or None before any image.

@@ -18,6 +18,20 @@ With right perturbations R_GI Exp(dr_GI), p_GI + dp_GI, R_IC Exp(dr_IC), p_IC + 
 with J_pi = d pi / d p_C (2x3, lens included, CameraModel.project_jacobian). The landmark error
 enters the noise (eq. 20): Sigma = sigma_px^2 I + F_Ps Sigma_Ps F_Ps^T (2x2 per feature).
 
+Anchored landmarks (online extrinsic): a landmark positioned at an anchor image from the filter's
+camera pose there inherits that pose's extrinsic error, so a fixed P_G would "confirm" a wrong
+R_IC/p_IC (at rest the residual is zero whatever the extrinsic). With `anchors` (the landmark in its
+anchor camera frame p_Ca and the anchor IMU pose R_GIa, p_GIa, held fixed) the landmark follows
+the current extrinsic:
+
+    P_G(x) = R_GIa (R_IC p_Ca + p_IC) + p_GIa
+    d P_G / d dr_IC = -R_GIa R_IC [p_Ca]x      d P_G / d dp_IC = R_GIa
+
+and the extrinsic columns of H gain F_Ps d P_G / d(dr_IC, dp_IC). At the anchor pose they cancel
+(no extrinsic information without motion); rotation about other axes makes it observable (the
+hand-eye AX = XB constraint). The anchor IMU pose's own uncertainty can be added to Sigma_Ps
+by the caller (`VisibleLandmarks.cov_G`).
+
 Robustness: features behind the camera (z_C below min_depth_m) or projecting outside the image are
 dropped at every iterate. Outliers are rejected by a chi-square gate (95 %, 2 dof = 5.991) on
 e^T S^-1 e, decided once at the first linearisation (the prior) and then frozen, where
@@ -31,6 +45,7 @@ sq_sum = sum w e^T Sigma^-1 e, on columns [r_GI, p_GI(, r_IC, p_IC)] of state.LA
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -88,6 +103,28 @@ def reprojection_jacobians(camera: CameraModel, P_G: np.ndarray, R_GI: np.ndarra
     return px, p_C, H, F
 
 
+@dataclass(frozen=True, eq=False)
+class LandmarkAnchors:
+    """Anchor frames of N landmarks (rows aligned with VisibleLandmarks): the anchor IMU pose
+    R_GI (N, 3, 3), p_GI (N, 3) m (fixed), the landmark in the anchor camera frame p_C (N, 3) m,
+    and `valid` (N,) (False rows keep their fixed P_G)."""
+
+    R_GI: np.ndarray
+    p_GI: np.ndarray
+    p_C: np.ndarray
+    valid: np.ndarray
+
+
+def anchored_points(anchors: LandmarkAnchors, R_IC: np.ndarray, p_IC: np.ndarray):
+    """(P_G (N, 3), dP_G / d[dr_IC, dp_IC] (N, 3, 6)) of anchored landmarks at extrinsic (R_IC, p_IC)."""
+    q_I = anchors.p_C @ R_IC.T + p_IC                                     # R_IC p_Ca + p_IC
+    P_G = np.einsum("nij,nj->ni", anchors.R_GI, q_I) + anchors.p_GI
+    J = np.empty((P_G.shape[0], 3, 6))
+    J[:, :, 0:3] = -(anchors.R_GI @ (R_IC @ _skew_batch(anchors.p_C)))   # right perturbation of R_IC
+    J[:, :, 3:6] = anchors.R_GI
+    return P_G, J
+
+
 class CameraReprojModel:
     """Reprojection model of one image's visible landmarks; plug into esikf.iterated_update.
 
@@ -103,7 +140,8 @@ class CameraReprojModel:
     def __init__(self, camera: CameraModel, visible: VisibleLandmarks, pixel_noise_px: float = 1.0,
                  huber_px: float | None = 1.5, chi2_gate: float | None = CHI2_95_2DOF,
                  estimate_extrinsic: bool = True, *, prior_cov: np.ndarray | None = None,
-                 min_features: int = 5, min_depth_m: float = 0.05, border_px: float = 0.0):
+                 min_features: int = 5, min_depth_m: float = 0.05, border_px: float = 0.0,
+                 anchors: LandmarkAnchors | None = None):
         if not np.isfinite(pixel_noise_px) or pixel_noise_px <= 0.0:
             raise EstimatorError(f"camera pixel noise must be positive, got {pixel_noise_px} px "
                                  "(set camera.pixel_noise_px > 0)")
@@ -122,6 +160,7 @@ class CameraReprojModel:
         self.min_features = int(min_features)
         self.min_depth_m = float(min_depth_m)
         self.border_px = float(border_px)
+        self.anchors = anchors if anchors is not None and np.any(anchors.valid) else None
         self.gate_mask: np.ndarray | None = None      # frozen at the first call
         self.calls = 0
         self.n_used = 0
@@ -137,8 +176,14 @@ class CameraReprojModel:
     # 1. per-feature terms -----------------------------------------------------------------------
     def linearize(self, state: NavState):
         """(e (N, 2) px, H (N, 2, m), Sigma (N, 2, 2) px^2, valid (N,)) at `state` (eq. 16-20)."""
-        px, p_C, H, F = reprojection_jacobians(self.camera, self.P_G, state.R_GI, state.p_GI,
+        P_G, dP = self.P_G, None
+        if self.anchors is not None and self.estimate_extrinsic:            # landmarks follow R_IC, p_IC
+            Pa, dP = anchored_points(self.anchors, state.R_IC, state.p_IC)
+            P_G = np.where(self.anchors.valid[:, None], Pa, self.P_G)
+        px, p_C, H, F = reprojection_jacobians(self.camera, P_G, state.R_GI, state.p_GI,
                                                state.R_IC, state.p_IC)
+        if dP is not None:
+            H[:, :, 6:12] += np.where(self.anchors.valid[:, None, None], F @ dP, 0.0)
         e = px - self.z                                                    # eq. (16)
         Sigma = self.sigma2 * np.eye(2) + F @ self.cov_G @ np.transpose(F, (0, 2, 1))   # eq. (20)
         valid = ((p_C[:, 2] > self.min_depth_m) & self.camera.in_image(px, self.border_px)
@@ -198,4 +243,4 @@ class CameraReprojModel:
                                      "rms_px": float(np.sqrt(np.mean(np.sum(e * e, axis=1))))})
 
 
-__all__ = ["CameraReprojModel", "reprojection_jacobians", "CHI2_95_2DOF", "POSE_COLS", "FULL_COLS"]
+__all__ = ["CameraReprojModel", "LandmarkAnchors", "anchored_points", "reprojection_jacobians", "CHI2_95_2DOF", "POSE_COLS", "FULL_COLS"]
