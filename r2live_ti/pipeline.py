@@ -152,10 +152,15 @@ def resolve_calibration(source_calibration: dict, cfg: Config) -> dict:
 def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | None = None, *,
         use_camera: bool = True, start_s: float | None = None, end_s: float | None = None,
         on_progress: Callable[[Progress], None] | None = None, stop: threading.Event | None = None,
-        backend: str = "taichi", subscribers: Sequence[Callable] = ()) -> RunResult:
+        backend: str = "taichi", subscribers: Sequence[Callable] = (),
+        calibration_overrides: dict | None = None) -> RunResult:
     """Run the estimator over a recording and write the results folder. Returns the report.
 
     `subscribers` receive every estimator event (e.g. a live viewer); they must be quick.
+    `calibration_overrides`: canonical calibration keys replacing the recording's (e.g.
+    {"camera_time_offset_s": 0.0} to start the sliding window's t_d estimate from zero when the
+    recording carries the true offset). report.json's "calibration" holds the final camera-IMU
+    extrinsic and camera time offset of the estimator.
     """
     from .estimator import Estimator  # noqa: PLC0415 - keeps `import r2live_ti.pipeline` light
     from .io.sources import open_source  # noqa: PLC0415
@@ -168,12 +173,14 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     roles = ("imu", "lidar", "camera", "ground_truth") if use_camera and cfg.camera.enabled else ("imu", "lidar", "ground_truth")
     src = open_source(dataset, io_config=cfg.io, roles=roles)
     calib = resolve_calibration(src.calibration(), cfg)
+    calib.update(calibration_overrides or {})
     _write_text(out / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
     # 2. estimator and its map, events collected
     lidar_map = VoxelMap(cfg.map, cfg.lidar, backend=backend)
     est = Estimator(cfg, calib, lidar_map, camera=use_camera)
     stop = stop or threading.Event()
     state = _RunState(src, est, cfg, use_camera=use_camera and cfg.camera.enabled)
+    state.calib = calib
     state.spool_dir = out
     if cfg.output.write_map:
         from .map.dense_map import DenseMap  # noqa: PLC0415
@@ -224,6 +231,7 @@ class _RunState:
         self.gt = _PoseStore()  # ground truth, 8 floats a pose (a long run has ~10^5 of them)
         self.counts = {"imu": 0, "lidar": 0, "camera": 0, "ground_truth": 0}
         self.errors: list[str] = []
+        self.calib: dict = {}
         self.wall_s = 0.0
         self.last_stamp_s = 0.0
 
@@ -348,9 +356,39 @@ def _report(st: _RunState, n_frames: int, timings: list[dict], traj, cfg: Config
     }
     if hasattr(st.est, "summary"):
         report["estimator"] = st.est.summary()
+    report["calibration"] = final_calibration(st.est, st.calib)
+    win = getattr(getattr(st.est, "_camera", None), "window", None)   # vio.CameraUpdateHandler.window
+    if win is not None:
+        cpu = np.asarray(win.runner.solve_cpu_ms, float)
+        report["window"] = {**vars(win.stats), "threaded": bool(win.runner.threaded),
+                            "solve_cpu_ms_median": float(np.median(cpu)) if cpu.size else None,
+                            "solve_cpu_ms_p95": float(np.percentile(cpu, 95)) if cpu.size else None}
     if len(st.gt) and len(traj.stamps_s) >= 3:
         report["accuracy"] = _accuracy(traj, st.gt.trajectory())
     return report
+
+
+def final_calibration(est, calib: dict | None = None) -> dict:
+    """{"camera_time_offset_s", "R_IC" (3x3), "p_IC" (3,)}: the estimator's final camera-IMU extrinsic
+    (x_I = R_IC x_C + p_IC; the filter's and sliding window's estimate) and camera time offset (the
+    window's estimate, else the fixed one: calibration, else config camera.time_offset_s). Before
+    initialisation the extrinsic is the calibration's T_IC (identity when absent)."""
+    calib = calib or {}
+    handler = getattr(est, "_camera", None)   # the estimator's camera handler (vio.CameraUpdateHandler)
+    if handler is not None and hasattr(handler, "time_offset_s"):
+        td = float(handler.time_offset_s)
+    else:
+        cfg = getattr(est, "cfg", None)
+        td = float(calib.get("camera_time_offset_s", cfg.camera.time_offset_s if cfg is not None else 0.0))
+    nav = getattr(est, "state", None)
+    if nav is not None:
+        R_IC, p_IC = np.asarray(nav.R_IC, float), np.asarray(nav.p_IC, float)
+    elif hasattr(est, "R_IC"):
+        R_IC, p_IC = np.asarray(est.R_IC, float), np.asarray(est.p_IC, float)
+    else:
+        T = np.asarray(calib.get("T_IC", np.eye(4)), float)
+        R_IC, p_IC = T[:3, :3], T[:3, 3]
+    return {"camera_time_offset_s": td, "R_IC": R_IC.tolist(), "p_IC": p_IC.tolist()}
 
 
 def _accuracy(traj, gt_traj) -> dict:

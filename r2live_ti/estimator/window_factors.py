@@ -1,0 +1,318 @@
+"""Factors of the sliding-window graph (R2LIVE Section V, "FG-OPM"): residuals and analytic Jacobians.
+
+Every factor returns a *whitened* residual (unit covariance) and its Jacobians, so a factor's cost
+is |r|^2 and its normal-equation contribution J^T J, J^T r. Error states (issue 8 interface):
+
+    keyframe (15): [dr_GI, dp_GI, dv_G, db_g, db_a]   R_GI Exp(dr), additive elsewhere
+    globals  (7):  [dr_IC, dp_IC, dt_d]                R_IC Exp(dr_IC), p_IC + dp_IC, t_d + dt_d
+    landmark (3):  P_G + dP                            world frame, m
+
+Reprojection factor (vectorised over observations). A feature observed at the undistorted
+normalised coordinates xy, with image-plane velocity vel (1/s), in a keyframe whose state the
+filter placed at t = stamp - t_d_used. The image was really exposed at stamp - t_d, so the feature
+at the keyframe-state time is (VINS-Mono's time-offset model, first order in the velocity)
+
+    xy(stamp - t_d_used) = xy + vel ((stamp - t_d_used) - (stamp - t_d)) = xy + vel (t_d - t_d_used)
+
+and the residual on the normalised plane is
+
+    p_I = R_GI^T (P_G - p_GI),  p_C = R_IC^T (p_I - p_IC)
+    e   = p_C[:2] / p_C[2] - (xy + vel (t_d - t_d_used))                       (cf. eq. 16)
+
+whitened by S = diag(fx, fy) J_lens(xy) / sigma_px (vision.landmarks.whitening: the normalised-plane
+error mapped to pixels through the lens Jacobian, divided by the pixel noise). With J_n = d(p_C[:2]
+/ p_C[2]) / d p_C the Jacobians are those of eq. (17)-(18) on the normalised plane:
+
+    d e / d dr_GI = J_n R_IC^T [p_I]x      d e / d dp_GI = -J_n R_IC^T R_GI^T
+    d e / d dr_IC = J_n [p_C]x             d e / d dp_IC = -J_n R_IC^T
+    d e / d dt_d  = -vel                   d e / d P_G   =  J_n R_IC^T R_GI^T
+
+Robust loss: Huber on the whitened norm s = |S e| with threshold k (sigmas),
+rho(s^2) = s^2 for s <= k, 2 k s - k^2 beyond; IRLS weight w = rho' = min(1, k / s).
+
+Priors: `PosePrior` (the filter's keyframe pose with its 6x6 covariance, R2LIVE's "LiDAR pose
+constraint" in soft form), `LinearPrior` (a Gaussian on a tangent vector of some variables; the
+globals prior and the marginalisation prior), landmark priors (front-end P_G, cov_G).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import EstimatorError
+from ..geometry.so3 import exp_so3, jr, jr_inv, log_so3
+
+__all__ = ["skew_batch", "reprojection_factor", "huber_weights", "huber_cost", "sqrt_information",
+           "PosePrior", "LinearPrior", "inv3_batch", "ReprojectionTerms", "ImuEdges",
+           "imu_edges_linearize"]
+
+_MIN_Z = 1e-9
+
+
+def skew_batch(v: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) cross-product matrices [v]x."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def inv3_batch(M: np.ndarray) -> np.ndarray:
+    """Inverses of (N, 3, 3) matrices by the adjugate (closed form, vectorised)."""
+    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
+    d, e, f = M[:, 1, 0], M[:, 1, 1], M[:, 1, 2]
+    g, h, i = M[:, 2, 0], M[:, 2, 1], M[:, 2, 2]
+    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A + b * B + c * C
+    out = np.empty_like(M)
+    out[:, 0, 0], out[:, 1, 0], out[:, 2, 0] = A, B, C
+    out[:, 0, 1], out[:, 1, 1], out[:, 2, 1] = -(b * i - c * h), a * i - c * g, -(a * h - b * g)
+    out[:, 0, 2], out[:, 1, 2], out[:, 2, 2] = b * f - c * e, -(a * f - c * d), a * e - b * d
+    return out / det[:, None, None]
+
+
+@dataclass
+class ReprojectionTerms:
+    """Whitened residuals r (n, 2) and Jacobians for n observations; depth (n,) = p_C z (m).
+
+    J_pose (n, 2, 6) on [dr_GI, dp_GI] of the observing keyframe, J_glob (n, 2, 7) on
+    [dr_IC, dp_IC, dt_d], J_P (n, 2, 3) on the landmark. None when not requested."""
+
+    r: np.ndarray
+    depth: np.ndarray
+    J_pose: np.ndarray | None = None
+    J_glob: np.ndarray | None = None
+    J_P: np.ndarray | None = None
+
+
+def _cross_rows(a: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Rows of a (n, 2, 3) crossed with p (n, 3): a_k x p = a_k [p]x (explicit, faster than np.cross)."""
+    a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
+    p0, p1, p2 = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+    return np.stack([a1 * p2 - a2 * p1, a2 * p0 - a0 * p2, a0 * p1 - a1 * p0], axis=2)
+
+
+def reprojection_factor(P_G, R_GI, p_GI, R_IC, p_IC, xy, vel, dtd_s, S, jacobians: bool = True
+                        ) -> ReprojectionTerms:
+    """Reprojection residuals (module docstring) of n observations, vectorised.
+
+    P_G (n, 3) m; R_GI (n, 3, 3), p_GI (n, 3) the observing keyframe's pose; R_IC (3, 3), p_IC (3,);
+    xy (n, 2) undistorted normalised coords; vel (n, 2) 1/s; dtd_s (n,) = t_d - t_d_used (s);
+    S (n, 2, 2) whitening. Points behind the camera keep finite (meaningless) values: callers
+    mask them with `depth`. Row-vector identity used below: a [p]x = a x p."""
+    n = P_G.shape[0]
+    p_I = np.matmul((P_G - p_GI)[:, None, :], R_GI)[:, 0, :]        # R_GI^T (P_G - p_GI)
+    p_C = (p_I - p_IC) @ R_IC                                        # R_IC^T (p_I - p_IC)
+    z = p_C[:, 2]
+    zs = np.where(np.abs(z) > _MIN_Z, z, _MIN_Z)
+    iz = 1.0 / zs
+    proj = p_C[:, :2] * iz[:, None]
+    e = proj - (xy + vel * dtd_s[:, None])                           # cf. eq. (16), normalised plane
+    r = np.matmul(S, e[:, :, None])[:, :, 0]
+    if not jacobians:
+        return ReprojectionTerms(r, z)
+    # S J_n with J_n = [[1/z, 0, -x/z], [0, 1/z, -y/z]]  (x, y = proj)
+    SJ = np.empty((n, 2, 3))
+    SJ[:, :, 0:2] = S * iz[:, None, None]
+    SJ[:, :, 2] = -np.matmul(S, proj[:, :, None])[:, :, 0] * iz[:, None]
+    SJ_CI = (SJ.reshape(-1, 3) @ R_IC.T).reshape(n, 2, 3)          # S J_n R_IC^T
+    J_P = np.matmul(SJ_CI, np.transpose(R_GI, (0, 2, 1)))            # eq. (18) on the normalised plane
+    J_pose = np.empty((n, 2, 6))
+    J_pose[:, :, 0:3] = _cross_rows(SJ_CI, p_I)                      # eq. (17), dr_GI: S J_n R_IC^T [p_I]x
+    J_pose[:, :, 3:6] = -J_P                                         # dp_GI
+    J_glob = np.empty((n, 2, 7))
+    J_glob[:, :, 0:3] = _cross_rows(SJ, p_C)                         # dr_IC: S J_n [p_C]x
+    J_glob[:, :, 3:6] = -SJ_CI                                       # dp_IC
+    J_glob[:, :, 6] = -np.matmul(S, vel[:, :, None])[:, :, 0]        # dt_d through the feature velocity
+    return ReprojectionTerms(r, z, J_pose, J_glob, J_P)
+
+
+def imu_edges_linearize(E: "ImuEdges", Ri, pi, vi, bgi, bai, Rj, pj, vj, bgj, baj, g_G):
+    """Batched IMU preintegration residuals and Jacobians for E edges (the formulas of
+    estimator.preintegration.Preintegration.linearize, vectorised over edges; parity-tested):
+
+        r_R = Log((dR Exp(J_R_bg dbg))^T R_i^T R_j)
+        r_p = R_i^T (p_j - p_i - v_i T - g T^2 / 2) - (dp + J_p_bg dbg + J_p_ba dba)
+        r_v = R_i^T (v_j - v_i - g T) - (dv + J_v_bg dbg + J_v_ba dba)
+        r_bg = b_g_j - b_g_i, r_ba = b_a_j - b_a_i,   dbg = b_g_i - b_g_lin, dba = b_a_i - b_a_lin
+
+    States as arrays (E, 3, 3) / (E, 3). Returns r (E, 15), Ji (E, 15, 15), Jj (E, 15, 15)."""
+    T = E.dt[:, None]
+    dbg, dba = bgi - E.bg_lin, bai - E.ba_lin
+    phi = np.einsum("eij,ej->ei", E.J_R_bg, dbg)
+    E_phi, Jr_phi = exp_so3(phi), jr(phi)
+    Rt = np.transpose(Ri, (0, 2, 1))
+    M = np.transpose(E.dR @ E_phi, (0, 2, 1)) @ Rt @ Rj              # Exp(r_R)
+    u_p = np.einsum("eij,ej->ei", Rt, pj - pi - vi * T - 0.5 * g_G * T * T)
+    u_v = np.einsum("eij,ej->ei", Rt, vj - vi - g_G * T)
+    n = E.dt.size
+    r = np.empty((n, 15))
+    r[:, 0:3] = e = log_so3(M)
+    r[:, 3:6] = u_p - (E.dp + np.einsum("eij,ej->ei", E.J_p_bg, dbg) + np.einsum("eij,ej->ei", E.J_p_ba, dba))
+    r[:, 6:9] = u_v - (E.dv + np.einsum("eij,ej->ei", E.J_v_bg, dbg) + np.einsum("eij,ej->ei", E.J_v_ba, dba))
+    r[:, 9:12] = bgj - bgi
+    r[:, 12:15] = baj - bai
+    Jinv = jr_inv(e)
+    I3 = np.eye(3)
+    Ji, Jj = np.zeros((n, 15, 15)), np.zeros((n, 15, 15))
+    Ji[:, 0:3, 0:3] = -Jinv @ np.transpose(Rj, (0, 2, 1)) @ Ri
+    Ji[:, 0:3, 9:12] = -Jinv @ np.transpose(M, (0, 2, 1)) @ Jr_phi @ E.J_R_bg
+    Jj[:, 0:3, 0:3] = Jinv
+    Ji[:, 3:6, 0:3] = skew_batch(u_p)
+    Ji[:, 3:6, 3:6], Ji[:, 3:6, 6:9] = -Rt, -Rt * T[:, :, None]
+    Ji[:, 3:6, 9:12], Ji[:, 3:6, 12:15] = -E.J_p_bg, -E.J_p_ba
+    Jj[:, 3:6, 3:6] = Rt
+    Ji[:, 6:9, 0:3] = skew_batch(u_v)
+    Ji[:, 6:9, 6:9] = -Rt
+    Ji[:, 6:9, 9:12], Ji[:, 6:9, 12:15] = -E.J_v_bg, -E.J_v_ba
+    Jj[:, 6:9, 6:9] = Rt
+    Ji[:, 9:12, 9:12] = Ji[:, 12:15, 12:15] = -I3
+    Jj[:, 9:12, 9:12] = Jj[:, 12:15, 12:15] = I3
+    return r, Ji, Jj
+
+
+@dataclass
+class ImuEdges:
+    """Stacked preintegrated measurements of E edges (snapshots of W1's Preintegration objects):
+    dt (E,) s, dR (E, 3, 3), dv, dp (E, 3), linearisation biases, bias Jacobians (E, 3, 3), and the
+    sqrt information L (E, 15, 15) of each edge's covariance."""
+
+    dt: np.ndarray
+    dR: np.ndarray
+    dv: np.ndarray
+    dp: np.ndarray
+    bg_lin: np.ndarray
+    ba_lin: np.ndarray
+    J_R_bg: np.ndarray
+    J_v_bg: np.ndarray
+    J_v_ba: np.ndarray
+    J_p_bg: np.ndarray
+    J_p_ba: np.ndarray
+    L: np.ndarray
+
+    def subset(self, mask: np.ndarray) -> "ImuEdges":
+        return ImuEdges(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
+
+    @classmethod
+    def stack(cls, items: list) -> "ImuEdges":
+        """From a list of (Preintegration, L) pairs."""
+        pre = [p for p, _ in items]
+        f = lambda name: np.stack([np.asarray(getattr(p, name), np.float64) for p in pre])  # noqa: E731
+        return cls(np.array([float(p.dt_s) for p in pre]), f("dR"), f("dv"), f("dp"), f("b_g_lin"),
+                   f("b_a_lin"), f("J_R_bg"), f("J_v_bg"), f("J_v_ba"), f("J_p_bg"), f("J_p_ba"),
+                   np.stack([L for _, L in items]))
+
+
+def huber_weights(s: np.ndarray, k: float | None) -> np.ndarray:
+    """IRLS weights rho'(s^2) = min(1, k / s) for whitened norms s (k None/0: least squares)."""
+    if not k:
+        return np.ones_like(s)
+    return np.where(s > k, k / np.maximum(s, 1e-300), 1.0)
+
+
+def huber_cost(s: np.ndarray, k: float | None) -> np.ndarray:
+    """rho(s^2): s^2 inside the threshold, 2 k s - k^2 beyond (continuous, C1)."""
+    if not k:
+        return s * s
+    return np.where(s > k, 2.0 * k * s - k * k, s * s)
+
+
+def sqrt_information(cov: np.ndarray, name: str) -> np.ndarray:
+    """L with L^T L = cov^-1 (upper Cholesky factor of the information), for whitening."""
+    cov = np.asarray(cov, np.float64)
+    if not np.all(np.isfinite(cov)):
+        raise EstimatorError(f"{name}: covariance has non-finite entries; pass a finite SPD matrix")
+    try:
+        info = np.linalg.inv(0.5 * (cov + cov.T))
+        return np.linalg.cholesky(0.5 * (info + info.T)).T
+    except np.linalg.LinAlgError as exc:
+        raise EstimatorError(f"{name}: covariance is not positive definite ({exc}); "
+                             "pass an SPD covariance (add a small diagonal if it is singular)") from exc
+
+
+@dataclass
+class PosePrior:
+    """Gaussian on a keyframe pose: r = L [Log(R_0^T R_GI), p_GI - p_0] with L^T L = cov^-1.
+
+    R2LIVE holds the LiDAR poses fixed; this is the soft form with the filter's covariance."""
+
+    R_0: np.ndarray
+    p_0: np.ndarray
+    L: np.ndarray                     # (6, 6) sqrt information
+
+    def evaluate(self, R_GI: np.ndarray, p_GI: np.ndarray, jacobians: bool = True):
+        """(r (6,), J (6, 6) on [dr_GI, dp_GI] or None)."""
+        d = np.concatenate([log_so3(self.R_0.T @ R_GI), p_GI - self.p_0])
+        r = self.L @ d
+        if not jacobians:
+            return r, None
+        J = self.L.copy()
+        J[:, 0:3] = self.L[:, 0:3] @ jr_inv(d[0:3])
+        return r, J
+
+
+@dataclass
+class LinearPrior:
+    """Gaussian on the tangent of some variables, linearised once (first-estimate Jacobians).
+
+    r = r0 + J0 dx, dx = x (-) x_lin with the boxminus of each block; the rotation blocks' exact
+    Jacobian d dx / d delta = Jr^-1(dx_rot) is applied on the right. `rot_blocks` lists the start
+    indices of the rotation blocks of dx; x is given as a list of blocks (rotation matrices for
+    rotation blocks, vectors otherwise), flattened in order."""
+
+    J0: np.ndarray                    # (m, d)
+    r0: np.ndarray                    # (m,)
+    x_lin: list                       # blocks at the linearisation point
+    rot_blocks: tuple                 # indices into x_lin of the rotation blocks
+
+    @classmethod
+    def from_information(cls, H: np.ndarray, g: np.ndarray, x_lin: list, rot_blocks: tuple,
+                         rel_eps: float = 1e-10) -> "LinearPrior":
+        """Sqrt form of the quadratic dx^T H dx + 2 g^T dx (+ const). With the Jacobi scaling
+        D = diag(H) (the blocks have very different units: IMU biases vs time offset),
+        D^-1/2 H D^-1/2 = V Lambda V^T over the eigenvalues above rel_eps * max, and
+        J0 = Lambda^1/2 V^T D^1/2, r0 = Lambda^-1/2 V^T D^-1/2 g (so J0^T J0 = H, J0^T r0 = g)."""
+        H = 0.5 * (H + H.T)
+        d = np.sqrt(np.maximum(np.diag(H), 1e-300))
+        lam, V = np.linalg.eigh(H / d[:, None] / d[None, :])
+        keep = lam > rel_eps * max(float(lam.max(initial=0.0)), 1e-300)
+        lam, V = lam[keep], V[:, keep]
+        sq = np.sqrt(lam)
+        J0 = sq[:, None] * V.T * d[None, :]
+        r0 = (V.T @ (g / d)) / sq
+        return cls(J0, r0, [np.array(b, np.float64) for b in x_lin], tuple(rot_blocks))
+
+    def tangent(self, x: list) -> tuple[np.ndarray, list]:
+        """dx = x (-) x_lin (flattened) and the per-block right Jacobians (None for vector blocks)."""
+        parts, jac = [], []
+        for i, (b, b0) in enumerate(zip(x, self.x_lin)):
+            if i in self.rot_blocks:
+                d = log_so3(b0.T @ b)
+                parts.append(d)
+                jac.append(jr_inv(d))
+            else:
+                parts.append(np.atleast_1d(np.asarray(b, np.float64) - b0).reshape(-1))
+                jac.append(None)
+        return np.concatenate(parts), jac
+
+    def evaluate(self, x: list, jacobians: bool = True):
+        """(r (m,), J (m, d) or None) at the blocks x."""
+        dx, jac = self.tangent(x)
+        r = self.r0 + self.J0 @ dx
+        if not jacobians:
+            return r, None
+        J = self.J0.copy()
+        col = 0
+        for b0, Jb in zip(self.x_lin, jac):
+            n = 3 if Jb is not None else b0.size
+            if Jb is not None:
+                J[:, col:col + 3] = self.J0[:, col:col + 3] @ Jb
+            col += n
+        return r, J
+
+
+def boxplus_rotations(R: np.ndarray, dr: np.ndarray) -> np.ndarray:
+    """R Exp(dr), vectorised over (K, 3, 3) / (K, 3)."""
+    return R @ exp_so3(dr)

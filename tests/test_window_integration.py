@@ -1,0 +1,372 @@
+"""Sliding-window integration (estimator/window_worker.py, vio.CameraUpdateHandler, pipeline report):
+the IMU input between keyframes is the one the filter propagated with, the runner's synchronous and
+threaded modes, results applied back consistently, and end to end on a short simulated recording
+(deterministic synchronous mode, threaded mode applying results, t_d recovered, report calibration).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from r2live_ti.config import Config, ImuConfig
+from r2live_ti.errors import EstimatorError
+from r2live_ti.estimator.imu import ImuPropagator
+from r2live_ti.estimator.state import FilterState, NavState, initial_covariance
+from r2live_ti.estimator.window_worker import ImuTrack, WindowIntegration, WindowRunner
+from r2live_ti.geometry import exp_so3
+
+
+# ---- IMU input between keyframes ------------------------------------------------------------------
+
+def _samples(rng, n=40, rate_hz=200.0):
+    t = np.arange(n) / rate_hz + 0.013
+    g = 0.3 * rng.standard_normal((n, 3))
+    a = np.array([0.2, -0.1, 9.81]) + 0.5 * rng.standard_normal((n, 3))
+    return t, g, a
+
+
+def test_imu_inputs_integrate_the_piecewise_linear_signal_exactly():
+    rng = np.random.default_rng(0)
+    t, g, a = _samples(rng)
+    tr = ImuTrack(max_gap_s=0.05)
+    for k in range(t.size):
+        tr.add(t[k], g[k], a[k])
+    t_a, t_b = t[3] + 0.0017, t[30] - 0.0021           # both inside sample intervals
+    dt, gi, ai = tr.inputs(t_a, t_b)
+    assert np.isclose(dt.sum(), t_b - t_a) and np.all(dt > 0)
+    fine = np.linspace(t_a, t_b, 200001)
+    for vals, got in ((g, gi), (a, ai)):
+        exact = np.array([np.trapezoid(np.interp(fine, t, vals[:, c]), fine) for c in range(3)])
+        np.testing.assert_allclose((dt[:, None] * got).sum(axis=0), exact, rtol=0, atol=1e-8)
+
+
+def test_imu_inputs_hold_the_earlier_sample_across_a_gap():
+    tr = ImuTrack(max_gap_s=0.02)
+    tr.add(0.0, [1.0, 0, 0], [0, 0, 1.0])
+    tr.add(0.1, [3.0, 0, 0], [0, 0, 5.0])                  # a 100 ms gap
+    dt, g, a = tr.inputs(0.02, 0.07)
+    np.testing.assert_allclose(dt, [0.05])
+    np.testing.assert_allclose(g[0], [1.0, 0, 0])
+    np.testing.assert_allclose(a[0], [0, 0, 1.0])
+    tr.drop_before(0.1)
+    assert len(tr) == 1
+
+
+def test_preintegration_of_the_inputs_matches_the_filter_propagation():
+    pre = pytest.importorskip("r2live_ti.estimator.preintegration")
+    rng = np.random.default_rng(1)
+    t, g, a = _samples(rng, n=60)
+    cfg = ImuConfig()
+    b_g, b_a = np.array([0.01, -0.02, 0.005]), np.array([0.05, 0.02, -0.03])
+    t_a, t_b = t[5] + 0.0013, t[50] + 0.0031
+    nav0 = NavState(exp_so3(np.array([0.1, -0.2, 0.3])), np.array([1.0, 2.0, 3.0]), np.eye(3), np.zeros(3),
+                    np.array([0.5, -0.3, 0.1]), b_g, b_a, t_a)
+    # 1. the filter: start at t_a with the input interpolated there, propagate sample by sample to t_b
+    prop = ImuPropagator(cfg)
+    fs = FilterState(nav0, initial_covariance(0.1, 0.1, 0.1, 0.01, 0.01, 0.0, 0.0))
+    s = (t_a - t[5]) / (t[6] - t[5])
+    prop.reset(g[5] + s * (g[6] - g[5]), a[5] + s * (a[6] - a[5]))
+    for k in range(6, 51):
+        prop.propagate_to(fs, t[k], g[k], a[k])
+    gb, ab = prop.input_at(t_b, fs.nav.t_s, t[51], g[51], a[51])
+    prop.propagate_to(fs, t_b, gb, ab)
+    # 2. the preintegration of ImuTrack's inputs from the same state
+    tr = ImuTrack(cfg.max_gap_s)
+    for k in range(t.size):
+        tr.add(t[k], g[k], a[k])
+    pi = pre.Preintegration(b_g, b_a, pre.ImuNoise.from_config(cfg))
+    pi.integrate_many(*tr.inputs(t_a, t_b))
+    xi = pre.KeyframeState(t_s=t_a, R_GI=np.array(nav0.R_GI), p_GI=np.array(nav0.p_GI), v_G=np.array(nav0.v_G),
+                           b_g=b_g, b_a=b_a)
+    xj = pi.predict(xi, prop.g_G)
+    nav = fs.nav
+    assert np.abs(xj.R_GI - nav.R_GI).max() < 1e-9
+    np.testing.assert_allclose(xj.v_G, nav.v_G, atol=1e-8)
+    np.testing.assert_allclose(xj.p_GI, nav.p_GI, atol=1e-8)
+
+
+# ---- runner --------------------------------------------------------------------------------------
+
+class FakeWindow:
+    """Records what it was given; solve() returns a WindowResult-like record."""
+
+    def __init__(self, delay_s=0.0, fail=None):
+        self.added, self.solves, self.delay_s, self.fail = [], 0, delay_s, fail
+        self.release = threading.Event()
+        self.release.set()
+
+    def add_keyframe(self, kf, landmarks):
+        self.added.append(kf.frame_index)
+
+    def solve(self):
+        self.release.wait(5.0)
+        time.sleep(self.delay_s)
+        if self.fail is not None:
+            raise self.fail
+        self.solves += 1
+        n = min(len(self.added), 3)
+        kfs = [SimpleNamespace(R_GI=np.eye(3), p_GI=np.array([float(i), 0, 0])) for i in self.added[-n:]]
+        return SimpleNamespace(ids=np.array([1, 2, 99]), P_G=np.array([[1.0, 2, 3], [4, 5, 6], [7, 8, 9]]),
+                               cov_G=np.tile(np.eye(3) * 1e-4, (3, 1, 1)), R_IC=exp_so3(np.array([0.0, 0.0, 0.01])),
+                               p_IC=np.array([0.1, 0.0, 0.0]), td_s=0.02 + 0.001 * self.solves,
+                               cov_globals=np.eye(7) * 1e-6, keyframes=kfs, iterations=3, cost_initial=10.0,
+                               cost_final=2.0, time_ms=1.5, n_obs=100, n_outliers=2)
+
+
+def _kf(i):
+    return SimpleNamespace(frame_index=i)
+
+
+def test_synchronous_runner_solves_every_keyframe_in_order():
+    w = FakeWindow()
+    r = WindowRunner(w, threaded=False)
+    for i in range(4):
+        r.submit(_kf(i), {})
+    res, frames = r.poll()
+    assert w.added == [0, 1, 2, 3] and w.solves == 4 and r.stats.solves == 4 and r.stats.merged == 0
+    assert frames == [1, 2, 3] and [k.p_GI[0] for k in res.keyframes] == [1.0, 2.0, 3.0]
+    assert r.poll() is None
+
+
+def test_threaded_runner_merges_pending_keyframes_and_drains_on_close():
+    w = FakeWindow()
+    w.release.clear()                                   # the first solve blocks until released
+    r = WindowRunner(w, threaded=True)
+    r.submit(_kf(0), {})
+    for _ in range(200):                                # wait until the worker took job 0
+        if w.added:
+            break
+        time.sleep(0.005)
+    for i in range(1, 5):
+        r.submit(_kf(i), {})                            # one pending job: 1..4 merged into it
+    w.release.set()
+    r.close(drain=True)
+    assert w.added == [0, 1, 2, 3, 4]                   # no keyframe lost
+    assert w.solves == 2 and r.stats.merged == 3 and r.stats.submitted == 5
+    res, frames = r.poll()
+    assert frames == [2, 3, 4]
+
+
+def test_runner_counts_numerical_failures_and_reraises_bugs():
+    r = WindowRunner(FakeWindow(fail=EstimatorError("singular")), threaded=False)
+    r.submit(_kf(0), {})
+    assert r.stats.failed == 1 and r.poll() is None
+    r = WindowRunner(FakeWindow(fail=TypeError("bug")), threaded=True)
+    r.submit(_kf(0), {})
+    r.close()
+    with pytest.raises(TypeError):
+        r.poll()
+
+
+# ---- applying results ------------------------------------------------------------------------------
+
+def _integration(cfg=None, td0=0.0):
+    cfg = cfg or Config()
+    win = WindowIntegration.__new__(WindowIntegration)
+    win.cfg, win.imu_cfg, win.td0_s = cfg, cfg.imu, td0
+    win.max_td_change_s = cfg.window.time_offset_max_change_s
+    win.runner = WindowRunner(FakeWindow(), threaded=False)
+    win.last = {}
+    return win
+
+
+def _frontend():
+    from r2live_ti.estimator.vision.landmarks import Landmark
+
+    lms = {1: Landmark(1, 0, 0, "triangulated", np.zeros(3), np.eye(3)),
+           2: Landmark(2, 0, 0, "rejected"),
+           3: Landmark(3, 0, 0, "depth_prior", np.ones(3), np.eye(3))}
+    kf_poses = {}
+    mgr = SimpleNamespace(landmarks=lms, set_keyframe_pose=lambda fi, R, p: kf_poses.__setitem__(fi, (R, p)))
+    return SimpleNamespace(landmarks=mgr, time_offset_s=0.0), kf_poses
+
+
+def test_apply_updates_existing_landmarks_extrinsic_td_and_keyframe_poses():
+    win = _integration()
+    fe, kf_poses = _frontend()
+    nav = NavState.identity(1.0)
+    fs = FilterState(nav, initial_covariance(0.1, 0.1, 0.1, 0.01, 0.01, 0.01, 0.01))
+    for i in range(3):
+        win.runner.submit(_kf(10 + i), {})
+    timings, health = win.apply(fs, fe)
+    np.testing.assert_array_equal(fe.landmarks.landmarks[1].P_G, [1.0, 2, 3])   # refined
+    assert fe.landmarks.landmarks[2].P_G is None                                 # rejected stays rejected
+    np.testing.assert_array_equal(fe.landmarks.landmarks[3].P_G, np.ones(3))    # not in the result
+    assert health["window_landmarks_applied"] == 1 and 99 not in fe.landmarks.landmarks
+    np.testing.assert_allclose(fs.nav.R_IC, exp_so3(np.array([0.0, 0.0, 0.01])))
+    np.testing.assert_allclose(fs.nav.p_IC, [0.1, 0, 0])
+    np.testing.assert_allclose(fs.block("r_IC"), np.eye(3) * 1e-6)
+    np.testing.assert_array_equal(fs.nav.p_GI, nav.p_GI)                         # pose untouched
+    assert np.isclose(fe.time_offset_s, 0.023) and health["window_td_s"] == fe.time_offset_s
+    assert sorted(kf_poses) == [10, 11, 12]
+    R, p = kf_poses[12]                                                          # R_GI I R_IC, R_GI p_IC + p_GI
+    np.testing.assert_allclose(p, [12.1, 0, 0])
+    assert {"window_solve", "window_apply"} <= set(timings) and health["window_iterations"] == 3
+    assert win.apply(fs, fe)[0] == {}                                            # nothing new
+
+
+def test_apply_clips_td_to_the_lag_margin():
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, time_offset_max_change_s=0.01))
+    win = _integration(cfg, td0=0.005)
+    fe, _ = _frontend()
+    fs = FilterState(NavState.identity(1.0), initial_covariance(0.1, 0.1, 0.1, 0.01, 0.01, 0.01, 0.01))
+    win.runner.submit(_kf(0), {})
+    win.apply(fs, fe)
+    assert np.isclose(fe.time_offset_s, 0.015)                                   # 0.021 clipped to 0.005 + 0.01
+
+
+def test_handler_lag_covers_the_td_search_range():
+    from r2live_ti.estimator.vio import CameraUpdateHandler
+
+    cfg = Config()
+    fe = SimpleNamespace(time_offset_s=0.01, camera=None, depth_lookup=None)
+    h = CameraUpdateHandler.__new__(CameraUpdateHandler)
+    h.vio, h.cfg, h._window_on = fe, cfg, True
+    lag_on = h.max_delay_s
+    h._window_on = False
+    lag_off = h.max_delay_s
+    assert np.isclose(lag_on - lag_off, cfg.window.time_offset_max_change_s)
+    assert lag_off >= 0.01
+
+
+# ---- end to end on a short simulated recording ------------------------------------------------------
+
+TRUE_TD_S = 0.03
+
+
+@pytest.fixture(scope="module")
+def td_recording(tmp_path_factory, ti_cpu):
+    """demo, seed 3, 7 s (2 s at rest), camera stamps 30 ms late (calibration says so)."""
+    pytest.importorskip("r2live_ti.estimator.window")
+    from r2live_ti.sim import simulate
+
+    path = tmp_path_factory.mktemp("win") / "demo7_td30.mcap"
+    simulate("demo", path, seed=3, duration_s=7.0, faults=f"time_offset:{TRUE_TD_S}", compressed_images=True)
+    return path
+
+
+def _run_estimator(path, *, threaded=False, td0=0.0, window=True, hook=None):
+    from r2live_ti.estimator import Estimator
+    from r2live_ti.io.sources import open_source
+    from r2live_ti.map import VoxelMap
+    from r2live_ti.pipeline import resolve_calibration
+
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, enabled=window, threaded=threaded))
+    src = open_source(path)
+    cal = resolve_calibration(src.calibration(), cfg)
+    assert np.isclose(cal["camera_time_offset_s"], TRUE_TD_S)
+    cal["camera_time_offset_s"] = td0                       # start the window's t_d from td0
+    est = Estimator(cfg, cal, VoxelMap(cfg.map, cfg.lidar))
+    poses = []
+    est.subscribe(lambda ev: poses.append(np.concatenate([ev.p_GI, np.ravel(ev.R_GI), ev.v_G, [ev.stamp_s]]))
+                  if type(ev).__name__ == "FrameProcessed" else None)
+    first = True
+    for rec in src:
+        est.feed(rec)
+        if first and hook is not None and est._camera is not None:
+            hook(est)
+            first = False
+    est.finish()
+    src.close()
+    return est, np.array(poses)
+
+
+@pytest.mark.slow
+def test_synchronous_window_is_deterministic_and_recovers_td(td_recording):
+    """Two synchronous runs give bit-identical trajectories; t_d (started at 0) ends within 3 ms of
+    the true 30 ms. Bound: the window sees ~10 keyframes x ~100 tracked features whose image-plane
+    velocities are KLT finite differences (~0.5 px over 50 ms -> ~10 px/s of noise at ~100 px/s of
+    motion), so the statistical error of t_d is a fraction of a ms; 3 ms (10 % of the offset) leaves
+    room for the constant-velocity model error on a 7 s walk with turns."""
+    est1, poses1 = _run_estimator(td_recording)
+    est2, poses2 = _run_estimator(td_recording)
+    assert poses1.shape == poses2.shape and poses1.shape[0] > 50
+    assert np.array_equal(poses1, poses2)
+    w = est1._camera.window
+    assert w is not None and w.stats.solves >= 10 and w.stats.applied >= 10 and w.stats.merged == 0
+    td = est1._camera.time_offset_s
+    assert abs(td - TRUE_TD_S) < 3e-3, td
+    assert td == est2._camera.time_offset_s
+
+
+@pytest.mark.slow
+def test_threaded_window_applies_results_consistently(td_recording):
+    checks = {"applied": 0, "moved": 0, "bad": []}
+
+    def hook(est):
+        h = est._camera
+        orig_start = h._window_start
+
+        def wrapped(fs):
+            out = orig_start(fs)
+            win = h.window
+            if win is not None and not hasattr(win.runner, "_orig_poll"):
+                win.runner._orig_poll = win.runner.poll
+                win.runner.last_got = None
+
+                def poll():
+                    got = win.runner._orig_poll()
+                    win.runner.last_got = got
+                    return got
+                win.runner.poll = poll
+            got = getattr(win.runner, "last_got", None) if win is not None else None
+            if got is not None:
+                res, _ = got
+                win.runner.last_got = None
+                checks["applied"] += 1
+                if not (np.array_equal(fs.nav.R_IC, res.R_IC) and np.array_equal(fs.nav.p_IC, res.p_IC)):
+                    checks["bad"].append("extrinsic")
+                td = float(np.clip(res.td_s, win.td0_s - win.max_td_change_s, win.td0_s + win.max_td_change_s))
+                if h.vio.time_offset_s != td:
+                    checks["bad"].append("td")
+                lms = h.vio.landmarks.landmarks
+                for k, i in enumerate(res.ids):
+                    lm = lms.get(int(i))
+                    if lm is None or lm.P_G is None or lm.status != "triangulated":
+                        continue           # gone, rejected, or LiDAR-placed (kept by default)
+                    checks["moved"] += 1
+                    if not np.array_equal(lm.P_G, res.P_G[k]):
+                        checks["bad"].append(f"landmark {int(i)}")
+            return out
+        h._window_start = wrapped
+
+    est, poses = _run_estimator(td_recording, threaded=True, td0=TRUE_TD_S, hook=hook)
+    w = est._camera.window
+    assert w.runner.threaded and w.runner._thread is None            # worker stopped in finish()
+    assert w.stats.solves >= 5 and checks["applied"] >= 5, (w.stats, checks["applied"])
+    assert checks["bad"] == [] and checks["moved"] > 0
+    assert abs(est._camera.time_offset_s - TRUE_TD_S) < 5e-3         # started at the truth, stays near it
+    assert np.all(np.isfinite(poses))
+
+
+@pytest.mark.slow
+def test_report_carries_the_final_calibration(td_recording, tmp_path):
+    from r2live_ti.pipeline import run
+
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, enabled=False),
+                              output=dataclasses.replace(cfg.output, write_map=False, report_html=False))
+    res = run(td_recording, tmp_path / "out", cfg, end_s=4.0, calibration_overrides={"camera_time_offset_s": 0.012})
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    cal = rep["calibration"]
+    assert set(cal) == {"camera_time_offset_s", "R_IC", "p_IC"}
+    assert np.asarray(cal["R_IC"]).shape == (3, 3) and np.asarray(cal["p_IC"]).shape == (3,)
+    assert cal["camera_time_offset_s"] == 0.012                     # window off: the fixed (overridden) t_d
+    R = np.asarray(cal["R_IC"])
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+    assert res.report["calibration"] == cal and "window" not in rep
+    # window on (synchronous): its t_d estimate is reported, and its counters
+    cfg_w = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, enabled=True))
+    res_w = run(td_recording, tmp_path / "out_w", cfg_w, end_s=5.0, calibration_overrides={"camera_time_offset_s": 0.0})
+    rep_w = json.loads((tmp_path / "out_w" / "report.json").read_text())
+    assert rep_w["window"]["solves"] >= 1 and rep_w["window"]["threaded"] is False
+    assert rep_w["calibration"]["camera_time_offset_s"] != 0.0       # moved from the overridden start
+    assert np.asarray(rep_w["calibration"]["R_IC"]).shape == (3, 3) and res_w.report["calibration"] == rep_w["calibration"]
