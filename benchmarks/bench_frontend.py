@@ -3,19 +3,27 @@
     python3 benchmarks/bench_frontend.py                       # EuRoC cam0 at 640x512, camera turning
     python3 benchmarks/bench_frontend.py --motion none         # the recording as it is (nearly static)
     python3 benchmarks/bench_frontend.py --detector fast --features 200 --repeat 3
+    python3 benchmarks/bench_frontend.py --baseline-rev HEAD   # before/after columns, same process
+
+With --baseline-rev, tracker.py and landmarks.py of that git revision are loaded beside the working
+tree's and every timed pass alternates between the two, so the ratio column compares them under the
+same load (the machine is shared and noisy; absolute numbers move, the ratios much less).
 
 Images: the 95 EuRoC V1_01 cam0 frames (../shared/data/euroc_v1_01_micro), resized to 640x512
 (the camera model is scaled to match). The first 4.7 s of V1_01 hardly move, so by default each
 frame is warped by a synthetic rotation (yaw/pitch oscillating, up to ~1.5 deg per frame) so that
-KLT has real motion and features leave and enter the view (detection runs every frame).
+KLT has real motion and features leave and enter the view.
 Stages: detect (spacing + grid detection), klt (forward + backward), ransac (essential matrix),
-total (the whole `track` call). Landmarks: `LandmarkManager.add_frame` on a synthetic scene with
-150 tracks and a 10-keyframe window (keyframe and non-keyframe frames separately).
+total (the whole `track` call). Landmarks: `LandmarkManager.visible` and `add_frame` on a synthetic
+scene with 150 tracks and a 10-keyframe window (keyframe and non-keyframe frames separately).
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -74,32 +82,50 @@ def load_frames(motion: str, zoom: float = 1.35):
     return virt, out
 
 
-def bench_tracker(cam, imgs, cfg, repeat):
-    stages = {k: [] for k in ("detect", "klt", "ransac", "total")}
-    counts, life = [], {}
+def load_baseline(rev: str):
+    """(FeatureTracker, LandmarkManager) classes of git revision `rev`, loaded as sibling modules."""
+    repo = Path(__file__).resolve().parents[1]
+    out = {}
+    for name in ("tracker", "landmarks"):
+        src = subprocess.run(["git", "show", f"{rev}:r2live_ti/estimator/vision/{name}.py"], cwd=repo,
+                             capture_output=True, text=True, check=True).stdout
+        path = Path(tempfile.mkdtemp(prefix="bench_frontend_")) / f"_{name}_baseline.py"
+        path.write_text(src)
+        spec = importlib.util.spec_from_file_location(f"r2live_ti.estimator.vision._{name}_baseline", path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod
+        spec.loader.exec_module(mod)
+        out[name] = mod
+    return out["tracker"].FeatureTracker, out["landmarks"].LandmarkManager
+
+
+def bench_tracker(cam, imgs, cfg, repeat, variants):
+    """variants: {name: FeatureTracker class}; timed passes alternate between them."""
+    stages = {v: {k: [] for k in ("detect", "klt", "ransac", "total")} for v in variants}
+    counts, life = {v: [] for v in variants}, {}
     for rep in range(repeat + 1):                 # pass 0 warms up OpenCV
-        tr = FeatureTracker(cam, cfg)
-        for k, img in enumerate(imgs):
-            f = tr.track(0.05 * k, img)
-            if rep == 0:
-                for i in f.ids:
-                    life[int(i)] = life.get(int(i), 0) + 1
-            if rep == 0 or k == 0:
-                continue
-            for s in stages:
-                stages[s].append(f.timings_ms[s])
-            counts.append((len(f), f.counts.get("tracked", 0), f.counts.get("new", 0), f.is_keyframe))
-    c = np.array(counts, np.float64)
-    return stages, c, np.array(list(life.values()))
+        for v, cls in variants.items():
+            tr = cls(cam, cfg)
+            for k, img in enumerate(imgs):
+                f = tr.track(0.05 * k, img)
+                if rep == 0 and v == "now":
+                    for i in f.ids:
+                        life[int(i)] = life.get(int(i), 0) + 1
+                if rep == 0 or k == 0:
+                    continue
+                for s in stages[v]:
+                    stages[v][s].append(f.timings_ms[s])
+                counts[v].append((len(f), f.counts.get("tracked", 0), f.counts.get("new", 0), f.is_keyframe))
+    return stages, {v: np.array(c, np.float64) for v, c in counts.items()}, np.array(list(life.values()))
 
 
-def bench_landmarks(cfg, frames=200, n=150, seed=0):
+def bench_landmarks(cfg, frames=200, n=150, seed=0, manager=LandmarkManager):
     rng = np.random.default_rng(seed)
     cam = CameraModel(W, H, 430.0, 431.0, 319.5, 255.5, "radtan", (-0.12, 0.02, 1e-4, -2e-4))
     R0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    mgr = LandmarkManager(cam, cfg, window_keyframes=10)
+    mgr = manager(cam, cfg, window_keyframes=10)
     live: dict[int, np.ndarray] = {}
-    next_id, kf_ms, other_ms = 0, [], []
+    next_id, kf_ms, other_ms, vis_ms = 0, [], [], []
     prev = np.zeros(0, np.int64)
     for k in range(frames):
         R, t = exp_so3(np.array([0.0, 0.0, 0.002 * k])) @ R0, np.array([0.0, 0.03 * k, 0.0])
@@ -119,9 +145,23 @@ def bench_landmarks(cfg, frames=200, n=150, seed=0):
         prev = ids
         t0 = time.perf_counter()
         mgr.visible(f)
+        t1 = time.perf_counter()
         mgr.add_frame(f, R, t)
-        (kf_ms if f.is_keyframe else other_ms).append((time.perf_counter() - t0) * 1e3)
-    return kf_ms[2:], other_ms[2:], mgr
+        vis_ms.append((t1 - t0) * 1e3)
+        (kf_ms if f.is_keyframe else other_ms).append((time.perf_counter() - t1) * 1e3)
+    return vis_ms[8:], kf_ms[2:], other_ms[2:], mgr
+
+
+def _compare(title, rows):
+    """rows: (stage, baseline values, current values) -> table with the median ratio now / baseline."""
+    print(f"\n{title}\n| {'stage':<22} | {'base med':>8} | {'base p95':>8} | {'now med':>8} | {'now p95':>8} "
+          f"| {'ratio med':>9} |")
+    print(f"|{'-' * 24}|{'-' * 10}|{'-' * 10}|{'-' * 10}|{'-' * 10}|{'-' * 11}|")
+    for name, b, n in rows:
+        b, n = np.asarray(b, np.float64), np.asarray(n, np.float64)
+        if b.size and n.size:
+            print(f"| {name:<22} | {np.median(b):>8.2f} | {np.percentile(b, 95):>8.2f} | {np.median(n):>8.2f} "
+                  f"| {np.percentile(n, 95):>8.2f} | {np.median(n) / max(np.median(b), 1e-9):>9.2f} |")
 
 
 def main() -> int:
@@ -131,6 +171,7 @@ def main() -> int:
     ap.add_argument("--features", type=int, default=150)
     ap.add_argument("--repeat", type=int, default=2, help="timed passes over the 95 frames")
     ap.add_argument("--threads", type=int, default=-1, help="cv2.setNumThreads (-1 = OpenCV default)")
+    ap.add_argument("--baseline-rev", default="", help="git revision to compare with (e.g. HEAD)")
     args = ap.parse_args()
     if not (EUROC / "mav0" / "cam0" / "data.csv").is_file():
         print(f"EuRoC micro recording not found at {EUROC}", file=sys.stderr)
@@ -139,18 +180,29 @@ def main() -> int:
         cv2.setNumThreads(args.threads)
     cfg = CameraConfig(max_features=args.features, detector=args.detector)
     cam, imgs = load_frames(args.motion)
-    stages, c, lengths = bench_tracker(cam, imgs, cfg, args.repeat)
+    variants, managers = {"now": FeatureTracker}, {"now": LandmarkManager}
+    if args.baseline_rev:
+        variants["base"], managers["base"] = load_baseline(args.baseline_rev)
+    stages, counts, lengths = bench_tracker(cam, imgs, cfg, args.repeat, variants)
     print(f"front end: {len(imgs)} EuRoC cam0 frames at {W}x{H}, motion={args.motion}, detector={args.detector}, "
           f"max_features={args.features}, OpenCV {cv2.__version__} ({cv2.getNumThreads()} threads)")
-    print(f"features/frame {c[:, 0].mean():.0f}, tracked {c[:, 1].mean():.0f}, new {c[:, 2].mean():.1f}, "
-          f"keyframes {100 * c[:, 3].mean():.0f} %")
+    for v, c in counts.items():
+        print(f"[{v}] features/frame {c[:, 0].mean():.0f}, tracked {c[:, 1].mean():.0f}, new {c[:, 2].mean():.1f}, "
+              f"frames detecting {100 * (c[:, 2] > 0).mean():.0f} %, keyframes {100 * c[:, 3].mean():.0f} %")
     q = np.percentile(lengths, [10, 25, 50, 75, 90])
     print(f"track lengths (frames, {len(lengths)} tracks): p10 {q[0]:.0f}, p25 {q[1]:.0f}, median {q[2]:.0f}, "
           f"p75 {q[3]:.0f}, p90 {q[4]:.0f}, max {lengths.max()}")
-    _table("tracker stages per image", [(k, v) for k, v in stages.items()])
-    kf, other, mgr = bench_landmarks(cfg)
-    _table(f"landmarks (synthetic, 150 tracks, window 10; {len(mgr)} stored at the end)",
-           [("add_frame keyframe", kf), ("add_frame other frame", other)])
+    lm = {v: bench_landmarks(cfg, manager=m) for v, m in managers.items()}
+    lm_rows = [("visible", 0), ("add_frame keyframe", 1), ("add_frame other frame", 2)]
+    if "base" in variants:
+        _compare("tracker stages per image (ms; base = " + args.baseline_rev + ")",
+                 [(k, stages["base"][k], stages["now"][k]) for k in stages["now"]])
+        _compare("landmarks (synthetic, 150 tracks, window 10)",
+                 [(name, lm["base"][j], lm["now"][j]) for name, j in lm_rows])
+        return 0
+    _table("tracker stages per image", [(k, v) for k, v in stages["now"].items()])
+    _table(f"landmarks (synthetic, 150 tracks, window 10; {len(lm['now'][3])} stored at the end)",
+           [(name, lm["now"][j]) for name, j in lm_rows])
     return 0
 
 

@@ -165,6 +165,7 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     from .estimator import Estimator  # noqa: PLC0415 - keeps `import r2live_ti.pipeline` light
     from .io.sources import open_source  # noqa: PLC0415
     from .map import VoxelMap  # noqa: PLC0415
+    from .map.downsample import VoxelDownsampler  # noqa: PLC0415
 
     cfg = config if isinstance(config, Config) else load_config(config)
     out = Path(out_dir)
@@ -177,7 +178,8 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     _write_text(out / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
     # 2. estimator and its map, events collected
     lidar_map = VoxelMap(cfg.map, cfg.lidar, backend=backend)
-    est = Estimator(cfg, calib, lidar_map, camera=use_camera)
+    downsampler = VoxelDownsampler() if backend == "taichi" else None   # same indices as the NumPy path
+    est = Estimator(cfg, calib, lidar_map, camera=use_camera, downsampler=downsampler)
     stop = stop or threading.Event()
     state = _RunState(src, est, cfg, use_camera=use_camera and cfg.camera.enabled)
     state.calib = calib

@@ -119,7 +119,7 @@ def test_covariance_is_consistent_by_monte_carlo():
 # ---- manager ---------------------------------------------------------------------------------
 
 def _run_manager(rng, P, poses, noise_px=0.0, kf_every=3, cfg=None, depth_lookup=None, mgr=None):
-    mgr = mgr or LandmarkManager(CAM, cfg or CameraConfig(), window_keyframes=6)
+    mgr = mgr if mgr is not None else LandmarkManager(CAM, cfg or CameraConfig(), window_keyframes=6)
     ids_all = np.arange(len(P))
     prev, out = (), []
     for k, (R, t) in enumerate(poses):
@@ -195,6 +195,40 @@ def test_parallax_check_and_lidar_depth_prior_on_a_plane():
     depth = np.linalg.norm(pos - o, axis=1)
     across = np.linalg.eigvalsh(cov)[:, :2]
     np.testing.assert_allclose(across, np.repeat((depth / CAM.focal_px)[:, None] ** 2, 2, axis=1), rtol=1e-6)
+
+
+def test_lidar_placed_landmarks_are_kept_and_not_solved_again(monkeypatch):
+    """depth_prior_over_triangulation (default): a landmark placed on the LiDAR map keeps that
+    position through later keyframes with parallax, and triangulate_batch is not asked to solve it;
+    visible() reads landmarks[id].P_G as it is now (the sliding window writes refined positions)."""
+    rng = np.random.default_rng(6)
+    P = np.column_stack([np.full(60, 8.0), rng.uniform(-3, 3, 60), rng.uniform(-2, 2, 60)])
+    biased = lambda o, u: (8.4 - o[0]) / u[0]                # a LiDAR depth 0.4 m too far
+    solved = []
+    real = lmod.triangulate_batch
+
+    def spy(xy, *a, **k):
+        solved.append(xy.shape[0])
+        return real(xy, *a, **k)
+
+    monkeypatch.setattr(lmod, "triangulate_batch", spy)
+    mgr = LandmarkManager(CAM, CameraConfig(), window_keyframes=6)
+    poses = _poses(12, step_m=0.15, yaw_step=0.0)            # sideways: several degrees of parallax
+    _run_manager(rng, P, poses[:1], depth_lookup=biased, mgr=mgr)
+    ids0, pos0, _ = mgr.positions()
+    assert len(ids0) >= 50 and all(mgr.landmarks[int(i)].status == "depth_prior" for i in ids0)
+    _run_manager(rng, P, poses[1:], depth_lookup=biased, mgr=mgr)
+    ids1, pos1, _ = mgr.positions()
+    kept = np.isin(ids1, ids0)
+    assert kept.sum() >= 40
+    np.testing.assert_array_equal(pos1[kept], pos0[np.searchsorted(ids0, ids1[kept])])
+    assert sum(solved) == 0                                   # nothing else to triangulate here
+    f = _frame(99, ids1[kept], _observe(P[ids1[kept]], *poses[-1]), False, ids1)
+    i = int(ids1[kept][0])
+    mgr.landmarks[i].P_G = P[i].copy()                         # what the window solver does
+    v = mgr.visible(f)
+    np.testing.assert_array_equal(v.ids, ids1[kept])
+    np.testing.assert_array_equal(v.P_G[0], P[i])
 
 
 def test_outlier_track_and_point_behind_are_rejected():

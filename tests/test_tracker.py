@@ -152,6 +152,57 @@ def test_rotation_prior_keeps_tracks_through_a_fast_turn(big_texture):
     assert len(_flow(f0, no_prior.track(0.05, img1))[0]) < len(p0) // 2   # the prior is what made it work
 
 
+def _slide(big_texture, k, step=(5, 2)):
+    """Frame k of the content moving by -step px per frame (features leave on the left/top)."""
+    x0, y0 = step[0] * k, step[1] * k
+    return np.ascontiguousarray(big_texture[y0:y0 + H, x0:x0 + W])
+
+
+def test_detection_runs_on_keyframes_and_when_tracks_run_low(big_texture):
+    """Ordinary frames detect only below redetect_ratio x max_features (or every redetect_every
+    frames); keyframes always refill; redetect_every=1 detects whenever a feature is missing."""
+    cfg = CameraConfig(max_features=100, keyframe_parallax_px=1e6, keyframe_min_tracked_ratio=0.0)
+    lazy = FeatureTracker(PINHOLE, cfg, redetect_ratio=0.9, redetect_every=10 ** 6)
+    eager = FeatureTracker(PINHOLE, cfg, redetect_ratio=1.0, redetect_every=1)
+    periodic = FeatureTracker(PINHOLE, cfg, redetect_ratio=0.0, redetect_every=3)
+    lazy_new, eager_new, periodic_new = [], [], []
+    for k in range(30):
+        img = _slide(big_texture, k)
+        fl, fe, fp = lazy.track(0.05 * k, img), eager.track(0.05 * k, img), periodic.track(0.05 * k, img)
+        assert fl.is_keyframe == fe.is_keyframe == (k == 0)          # only the first frame is a keyframe
+        if k == 0:
+            assert len(fl) == len(fe) == len(fp) == 100
+            continue
+        lazy_new.append(fl.counts["new"] > 0)
+        if fl.counts["new"] > 0:
+            assert fl.counts["tracked"] < 90 and len(fl) > fl.counts["tracked"]
+        else:
+            assert len(fl) == fl.counts["tracked"]
+        eager_new.append(fe.counts["new"] > 0)
+        assert (fe.counts["new"] > 0) == (fe.counts["tracked"] < 100)   # refilled whenever short
+        periodic_new.append(fp.counts["new"] > 0)
+    assert 0 < sum(lazy_new) < sum(eager_new)                       # lazy refills, but rarely
+    assert len(lazy.track(1.6, _slide(big_texture, 30))) >= 80        # never far below the budget
+    det = np.flatnonzero(periodic_new) + 1
+    assert det.size >= 5 and np.all(np.diff(det) >= 3)                # at most every third frame
+
+
+def test_tracker_klt_agrees_with_klt_match(big_texture):
+    """Tracking runs the backward pass on the forward survivors only: same positions and the same
+    survivors as the two full passes of klt_match (KLT tracks each point on its own)."""
+    cfg = CameraConfig(ransac_threshold_px=0.0, max_features=150)
+    tr = FeatureTracker(PINHOLE, cfg)
+    img0, img1 = _slide(big_texture, 0), _slide(big_texture, 3)      # 15 px: some leave the view
+    f0 = tr.track(0.0, img0)
+    f1 = tr.track(0.05, img1)
+    px_b, ok = klt_match(img0, img1, f0.px, cfg)
+    kept = np.isin(f0.ids, f1.ids)
+    assert ok.sum() < len(f0) and np.array_equal(kept, ok)            # nothing else dropped them here
+    np.testing.assert_array_equal(f1.px[~f1.is_new], px_b[ok])
+    c = f1.counts
+    assert c["lost_klt"] + c["lost_fb"] + c["lost_border"] == len(f0) - ok.sum()
+
+
 def test_fast_detector_budget_and_spacing():
     cfg = CameraConfig(detector="fast", fast_threshold=10, max_features=150, min_feature_dist_px=20.0)
     f = FeatureTracker(PINHOLE, cfg).track(0.0, band_limited(5))

@@ -180,6 +180,10 @@ class Estimator:
         self._gap_since_frame = False
         self._map_intensity: np.ndarray | None = None
         self._input_pending = False   # started by initialize(): the IMU input at the start is not known yet
+        self.gravity_alignment = None  # gravity.GravityAlignment once the LIO map frame is re-levelled
+        self._gravity: GravityAligner | None = None
+        self._last_update_t: float | None = None   # filter time of the last LiDAR update (s)
+        self._relock_left = 0          # scans left that update unrestricted after a LiDAR gap
         if camera and config.camera.enabled and "camera" in calib:
             self._enable_camera(calib)
 
@@ -527,11 +531,11 @@ class Estimator:
         # re-locking after a LiDAR gap (filter.degenerate_relock_scans), and not with a camera,
         # which observes the direction the LiDAR does not (LIVO tunnel 20 s: 0.140 m unrestricted,
         # 0.171 m restricted)
-        t_last = getattr(self, "_last_update_t", None)   # None: the first update, nothing to re-lock
+        t_last = self._last_update_t   # None: the first update, nothing to re-lock
         if t_last is not None and self.fs.nav.t_s - t_last > 0.5:
             self._relock_left = f.degenerate_relock_scans
-        relock = getattr(self, "_relock_left", 0) > 0
-        self._relock_left = max(getattr(self, "_relock_left", 0) - 1, 0)
+        relock = self._relock_left > 0
+        self._relock_left = max(self._relock_left - 1, 0)
         return [ObservedSubspaceModel(lid, f.degenerate_min_eig_ratio,
                                       restrict=f.restrict_degenerate_update and not relock and self._camera is None)]
 
@@ -572,8 +576,8 @@ class Estimator:
     def _align_gravity(self, prior: NavState, health: dict) -> None:
         """Feed the velocity innovation to the gravity aligner; once it is ready, propagate with
         the map-frame gravity it found and restart the accelerometer bias from its estimate."""
-        al, nav = getattr(self, "_gravity", None), self.fs.nav
-        t_last, self._last_update_t = getattr(self, "_last_update_t", None), nav.t_s
+        al, nav = self._gravity, self.fs.nav
+        t_last, self._last_update_t = self._last_update_t, nav.t_s
         if al is None or al.done or t_last is None or self._camera is not None:
             return  # with a camera, its updates also correct v between scans: not accounted for
         al.add(nav.t_s, nav.t_s - t_last, prior.v_G, nav.v_G, nav.R_GI, prior.b_a)

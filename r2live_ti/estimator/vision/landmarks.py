@@ -108,8 +108,8 @@ def _dlt(xy, valid, R_CG, t_C) -> np.ndarray:
     rx = xy[..., 0:1] * Pm[None, :, 2] - Pm[None, :, 0]      # (L, M, 4)
     ry = xy[..., 1:2] * Pm[None, :, 2] - Pm[None, :, 1]
     A = np.concatenate([rx, ry], axis=1) * np.concatenate([valid, valid], axis=1)[..., None]
-    _, _, Vt = np.linalg.svd(A)
-    X = Vt[:, -1, :]
+    _, V = np.linalg.eigh(np.transpose(A, (0, 2, 1)) @ A)   # right singular vectors of A (4x4, cheap)
+    X = V[:, :, 0]                                           # smallest singular value
     w = X[:, 3]
     bad = np.abs(w) < _MIN_W * np.linalg.norm(X[:, :3], axis=1)
     P = X[:, :3] / np.where(bad, 1.0, w)[:, None]
@@ -125,11 +125,12 @@ def _residuals(P, xy, valid, R_CG, t_C, S):
     zs = np.where(np.abs(z) > 1e-12, z, 1e-12)
     proj = pc[..., :2] / zs[..., None]
     r = (xy - proj) * valid[..., None]
-    Jpi = np.zeros(P.shape[:1] + R_CG.shape[:1] + (2, 3))                  # d pi / d p_C (eq. S10, f = 1)
-    Jpi[..., 0, 0] = Jpi[..., 1, 1] = 1.0 / zs
-    Jpi[..., :, 2] = -proj / zs[..., None]
-    J = -((S @ Jpi) @ R_CG[None]) * valid[..., None, None]
-    e = (S @ r[..., None])[..., 0]
+    # d pi / d P = d pi / d p_C R_CG (eq. S10, f = 1): rows (R_CG[0] - x R_CG[2]) / z, (R_CG[1] - y R_CG[2]) / z
+    w = (valid / zs)[..., None]
+    a0 = (R_CG[None, :, 0] - proj[..., 0:1] * R_CG[None, :, 2]) * w        # (L, M, 3)
+    a1 = (R_CG[None, :, 1] - proj[..., 1:2] * R_CG[None, :, 2]) * w
+    J = -(S[..., :, 0:1] * a0[..., None, :] + S[..., :, 1:2] * a1[..., None, :])   # (L, M, 2, 3)
+    e = S[..., :, 0] * r[..., 0:1] + S[..., :, 1] * r[..., 1:2]
     return e, J, z
 
 
@@ -252,12 +253,12 @@ class LandmarkManager:
     # 1. queries -------------------------------------------------------------------------------
     def visible(self, frame: TrackFrame) -> VisibleLandmarks:
         """Landmarks with a position (triangulated or depth prior) among `frame`'s features."""
-        idx = [k for k, i in enumerate(frame.ids) if (lm := self.landmarks.get(int(i))) is not None
-               and lm.P_G is not None]
-        idx = np.asarray(idx, np.int64)
-        lms = [self.landmarks[int(frame.ids[k])] for k in idx]
-        P = np.array([lm.P_G for lm in lms]).reshape(-1, 3)
-        C = np.array([lm.cov_G for lm in lms]).reshape(-1, 3, 3)
+        get = self.landmarks.get
+        found = [(k, lm) for k, i in enumerate(frame.ids.tolist()) if (lm := get(i)) is not None
+                 and lm.P_G is not None]
+        idx = np.fromiter((k for k, _ in found), np.int64, len(found))
+        P = np.array([lm.P_G for _, lm in found], np.float64).reshape(-1, 3)
+        C = np.array([lm.cov_G for _, lm in found], np.float64).reshape(-1, 3, 3)
         return VisibleLandmarks(idx, frame.ids[idx].copy(), frame.px[idx].copy(), frame.xy[idx].copy(), P, C)
 
     def positions(self, statuses=("triangulated", "depth_prior")) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -282,10 +283,11 @@ class LandmarkManager:
         t0 = time.perf_counter()
         self._frame_index += 1
         fi = self._frame_index
-        for i in frame.ids:                                   # 1. bookkeeping
-            lm = self.landmarks.get(int(i))
+        lms = self.landmarks
+        for i in frame.ids.tolist():                          # 1. bookkeeping
+            lm = lms.get(i)
             if lm is None:
-                self.landmarks[int(i)] = Landmark(int(i), fi, fi)
+                lms[i] = Landmark(i, fi, fi)
             else:
                 lm.last_seen_frame = fi
         stats = {"triangulated": 0, "refined": 0, "depth_prior": 0, "rejected": {}}
@@ -307,12 +309,12 @@ class LandmarkManager:
         xy = frame.xy[order]
         S = whitening(self.camera, xy, self.cfg.pixel_noise_px)
         self.window.append(_Keyframe(fi, R_GC, p_GC, frame.ids[order].copy(), xy, S))
-        for i in frame.ids:
-            self.landmarks[int(i)].n_keyframe_obs += 1
+        for i in frame.ids.tolist():
+            self.landmarks[i].n_keyframe_obs += 1
         while len(self.window) > self.window_keyframes:
             old = self.window.pop(0)
-            for i in old.ids:
-                lm = self.landmarks.get(int(i))
+            for i in old.ids.tolist():
+                lm = self.landmarks.get(i)
                 if lm is not None:
                     lm.n_keyframe_obs -= 1
 
@@ -329,15 +331,19 @@ class LandmarkManager:
 
     def _triangulate_keyframe(self, stats: dict) -> None:
         kf = self.window[-1]
-        cand = np.array([i for i in kf.ids if self.landmarks[int(i)].status != "rejected"
-                         and self.landmarks[int(i)].n_keyframe_obs >= 2], np.int64)
-        if cand.size == 0:
+        # LiDAR-placed landmarks stay where they are (_accept), so they are not solved for
+        skip = ("rejected", "depth_prior") if getattr(self.cfg, "depth_prior_over_triangulation", False) \
+            else ("rejected",)
+        lms = [lm for i in kf.ids.tolist() if (lm := self.landmarks[i]).status not in skip
+               and lm.n_keyframe_obs >= 2]
+        if not lms:
             return
+        cand = np.array([lm.id for lm in lms], np.int64)
         xy, valid, S = self._gather(cand)
         R = np.stack([k.R_GC for k in self.window])
         p = np.stack([k.p_GC for k in self.window])
-        init = np.array([self.landmarks[int(i)].P_G if self.landmarks[int(i)].status == "triangulated"
-                         else np.full(3, np.nan) for i in cand])
+        nan3 = np.full(3, np.nan)
+        init = np.array([lm.P_G if lm.status == "triangulated" else nan3 for lm in lms])
         res = triangulate_batch(xy, valid, R, p, S, P_init=init)
         err_px = self._pixel_errors(res.P_G, xy, valid, R, p)
         self._accept(cand, res, err_px, valid, stats)
@@ -405,9 +411,9 @@ class LandmarkManager:
     def _prune(self, fi: int) -> int:
         """Drop landmarks unseen for too long, pending ones without window observations, and the
         least recently seen beyond max_landmarks."""
-        max_unseen = int(self.cfg.landmark_max_unseen_frames)
-        dead = [i for i, lm in self.landmarks.items() if fi - lm.last_seen_frame >= max_unseen
-                or (lm.status == "pending" and lm.n_keyframe_obs <= 0 and lm.last_seen_frame < fi)]
+        stale = fi - int(self.cfg.landmark_max_unseen_frames)
+        dead = [i for i, lm in self.landmarks.items() if lm.last_seen_frame < fi and (lm.last_seen_frame <= stale
+                or (lm.n_keyframe_obs <= 0 and lm.status == "pending"))]
         for i in dead:
             del self.landmarks[i]
         extra = len(self.landmarks) - int(self.cfg.max_landmarks)

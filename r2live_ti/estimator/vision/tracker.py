@@ -11,14 +11,21 @@ keyframes of the sliding window feed the camera update and new tracks get triang
 2. RANSAC: an essential matrix is fitted to the surviving pairs in undistorted normalised
    coordinates (threshold ransac_threshold_px / focal); outliers are dropped.
 3. Spacing: tracks closer than min_feature_dist_px to a longer track are dropped.
-4. Detection: when fewer than max_features remain, corners (Shi-Tomasi with a quality relative
-   to the image's strongest corner, or FAST) are detected away from the existing features and
-   spread over a grid_cols x grid_rows grid: every cell is first filled up to its share of the
-   budget, the rest of the budget goes to the strongest remaining corners anywhere (so textured
-   cells take over from flat ones). New tracks get the next integer ids (never reused).
-5. Keyframe: the frame is a keyframe when it is the first, when the mean parallax of the tracks
+4. Keyframe: the frame is a keyframe when it is the first, when the mean parallax of the tracks
    shared with the last keyframe reaches keyframe_parallax_px, or when fewer than
    keyframe_min_tracked_ratio of the last keyframe's features are still tracked.
+5. Detection (on keyframes, on any frame where fewer than `redetect_ratio` x max_features
+   tracks are left, and at least every `redetect_every` frames while the budget is not full):
+   corners (Shi-Tomasi with a quality relative to the image's strongest corner, or FAST) are
+   detected away from the existing features and spread over a grid_cols x grid_rows grid: every
+   cell is first filled up to its share of the budget, the rest of the budget goes to the
+   strongest remaining corners anywhere (so textured cells take over from flat ones). New tracks
+   get the next integer ids (never reused).
+   Why keyframes: only keyframe observations position landmarks (landmarks.py), so a corner
+   found on an ordinary frame is of no use before the next keyframe; detecting there instead
+   gives the landmarks the same first observation and skips the full-image corner response
+   (about half of the per-image time) on most frames. The defaults (1.0, every frame) keep
+   detecting on every frame that misses a feature; see _REDETECT_RATIO.
 
 Everything is deterministic (OpenCV's RANSAC uses a fixed seed; ties are broken by position).
 Stage times in ms are returned with every frame.
@@ -44,6 +51,11 @@ __all__ = ["FeatureTracker", "TrackFrame", "to_gray", "klt_match", "ransac_inlie
 _BORDER_PX = 1.0
 _RANSAC_CONFIDENCE = 0.999
 _MIN_RANSAC_POINTS = 8
+# Default: detect on every frame that misses a feature (as before). redetect_ratio=0.7,
+# redetect_every=4 halves the tracker time on the tunnel run (detection on 36 % of the frames) but
+# moved its LIVO ATE from 0.289 to 0.322 m in one seeded run, so it is opt-in until that is understood.
+_REDETECT_RATIO = 1.0              # ordinary frames detect when fewer tracks than this x max_features
+_REDETECT_EVERY = 1                # ... or when this many frames passed since the last detection
 
 
 def to_gray(image: np.ndarray, encoding: str = "mono8") -> np.ndarray:
@@ -96,12 +108,21 @@ class FeatureTracker:
     """KLT feature tracker for one camera (see the module docstring for the steps).
 
     `config` is config.CameraConfig; `mask` (uint8, image size, 0 = never detect there) excludes
-    parts of the image; `clahe` equalises contrast before tracking (helps dark scenes)."""
+    parts of the image; `clahe` equalises contrast before tracking (helps dark scenes);
+    `redetect_ratio` (0..1): ordinary frames detect new corners only when fewer than this
+    fraction of max_features tracks are left, or when `redetect_every` frames have passed since
+    the last detection (keyframes always fill the budget; redetect_every=1 = detect whenever a
+    feature is missing)."""
 
     def __init__(self, camera: CameraModel, config: CameraConfig | None = None, *,
-                 mask: np.ndarray | None = None, clahe: bool = False):
+                 mask: np.ndarray | None = None, clahe: bool = False, redetect_ratio: float = _REDETECT_RATIO,
+                 redetect_every: int = _REDETECT_EVERY):
         self.camera = camera
         self.cfg = config or CameraConfig()
+        if not 0.0 <= float(redetect_ratio) <= 1.0:
+            raise CalibrationError(f"redetect_ratio must be within [0, 1], got {redetect_ratio}")
+        self.redetect_ratio = float(redetect_ratio)
+        self.redetect_every = max(1, int(redetect_every))
         if mask is not None and np.asarray(mask).shape != (camera.height, camera.width):
             raise CalibrationError(f"tracker mask shape {np.asarray(mask).shape} != image size "
                                    f"{(camera.height, camera.width)}")
@@ -121,9 +142,11 @@ class FeatureTracker:
         self._px = np.zeros((0, 2))
         self._xy = np.zeros((0, 2))
         self._len = np.zeros(0, np.int32)
-        self._kf_xy: dict[int, np.ndarray] = {}
+        self._kf_ids = np.zeros(0, np.int64)          # last keyframe's track ids (sorted) and xy
+        self._kf_xy = np.zeros((0, 2))
         self._kf_count = 0
         self._frame_index = -1
+        self._last_detect = -(10 ** 9)
         if not hasattr(self, "_next_id"):
             self._next_id = 0
 
@@ -156,10 +179,18 @@ class FeatureTracker:
         counts["tracked"] = int(ids.size)
         dt = stamp_s - self._prev_stamp
         vel = (xy - prev_xy) / dt if dt > 0 else np.zeros_like(xy)
-        # 4. detection
-        new_px = self._detect(img, px)
+        # 4. keyframe decision (on the tracks kept from the previous frame)
+        is_kf, parallax = self._keyframe(ids, xy)
+        # 5. detection: keyframes fill the budget, other frames only when many tracks were lost
+        n_max = int(self.cfg.max_features)
+        detect = is_kf or len(ids) < self.redetect_ratio * n_max or \
+            (len(ids) < n_max and self._frame_index - self._last_detect >= self.redetect_every)
+        new_px = np.zeros((0, 2))
+        if detect:
+            self._last_detect = self._frame_index
+            new_px = self._detect(img, px)
         t_end = time.perf_counter()
-        frame = self._assemble(stamp_s, ids, px, xy, vel, length, new_px, counts)
+        frame = self._assemble(stamp_s, ids, px, xy, vel, length, new_px, counts, is_kf, parallax)
         # keep our own copy: the caller may reuse its image buffer
         self._prev_img = img if img is not gray else img.copy()
         self._prev_stamp = float(stamp_s)
@@ -188,15 +219,21 @@ class FeatureTracker:
             init = self._predict(np.asarray(R_prev_cur, np.float64)).astype(np.float32).reshape(-1, 1, 2)
             flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev_img, img, p0, init, flags=flags, **self._lk)
-        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._prev_img, p1, p0.copy(),
-                                               flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self._lk)
-        p1, p0b = p1.reshape(-1, 2).astype(np.float64), p0b.reshape(-1, 2).astype(np.float64)
+        p1 = p1.reshape(-1, 2).astype(np.float64)
         ok_klt = (st1.ravel() == 1) & np.isfinite(p1).all(axis=1)
-        fb = np.linalg.norm(p0b - self._px, axis=1)
-        ok_fb = ok_klt & (st2.ravel() == 1) & (fb <= self.cfg.fb_max_err_px)
-        keep = ok_fb & self.camera.in_image(p1, _BORDER_PX)
-        counts.update(lost_klt=int((~ok_klt).sum()), lost_fb=int((ok_klt & ~ok_fb).sum()),
-                      lost_border=int((ok_fb & ~keep).sum()))
+        inside = np.zeros(n, bool)
+        inside[ok_klt] = self.camera.in_image(p1[ok_klt], _BORDER_PX)
+        # backward pass only for forward survivors inside the image (KLT tracks each point on its own)
+        ok_fb = np.zeros(n, bool)
+        sel = np.flatnonzero(inside)
+        if sel.size:
+            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._prev_img, p1[sel].astype(np.float32).reshape(-1, 1, 2),
+                                                   p0[sel].copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self._lk)
+            fb = np.linalg.norm(p0b.reshape(-1, 2).astype(np.float64) - self._px[sel], axis=1)
+            ok_fb[sel] = (st2.ravel() == 1) & (fb <= self.cfg.fb_max_err_px)
+        keep = ok_fb
+        counts.update(lost_klt=int((~ok_klt).sum()), lost_fb=int((inside & ~ok_fb).sum()),
+                      lost_border=int((ok_klt & ~inside).sum()))
         return keep, p1[keep]
 
     def _predict(self, R_prev_cur: np.ndarray) -> np.ndarray:
@@ -217,22 +254,25 @@ class FeatureTracker:
     def _spacing(self, px: np.ndarray, length: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """Indices of tracks kept so no two are closer than min_feature_dist_px (longest first;
         distances on the pixel grid, i.e. to about 1 px)."""
-        if len(px) < 2:
-            return np.arange(len(px))
-        order = np.lexsort((ids, -length))                 # longest first, older id on ties
+        n = len(px)
+        if n < 2:
+            return np.arange(n)
         r = max(1, int(round(self.cfg.min_feature_dist_px)))
-        occupied = np.zeros((self.camera.height, self.camera.width), np.uint8)
-        uv = np.clip(np.round(px).astype(int), 0, [self.camera.width - 1, self.camera.height - 1])
-        kept = []
-        for i in order:
-            u, v = int(uv[i, 0]), int(uv[i, 1])
-            if occupied[v, u]:
-                continue
-            kept.append(int(i))
-            cv2.circle(occupied, (u, v), r - 1, 1, -1)
-        return np.sort(np.asarray(kept, np.int64))
+        uv = np.round(px)
+        d2 = ((uv[:, None, :] - uv[None, :, :]) ** 2).sum(axis=2)
+        close = d2 <= (r - 1) ** 2                           # inside the disk of radius r - 1 px
+        np.fill_diagonal(close, False)
+        if not close.any():
+            return np.arange(n)
+        rank = np.empty(n, np.int64)
+        rank[np.lexsort((ids, -length))] = np.arange(n)      # longest first, older id on ties
+        kept = np.ones(n, bool)
+        for i in sorted(np.flatnonzero(close.any(axis=1)), key=lambda k: rank[k]):   # conflicts only
+            if kept[i]:
+                kept[close[i] & (rank > rank[i])] = False
+        return np.flatnonzero(kept)
 
-    # 4. ---------------------------------------------------------------------------------------
+    # 5. ---------------------------------------------------------------------------------------
     def _detect(self, img: np.ndarray, px: np.ndarray) -> np.ndarray:
         """New corners (M, 2) away from `px`, spread over the grid (module docstring, step 4)."""
         budget = int(self.cfg.max_features) - len(px)
@@ -276,8 +316,8 @@ class FeatureTracker:
                                     minDistance=float(self.cfg.min_feature_dist_px), mask=mask, blockSize=3)
         return np.zeros((0, 2)) if c is None else c.reshape(-1, 2).astype(np.float64)
 
-    # 5. ---------------------------------------------------------------------------------------
-    def _assemble(self, stamp_s, ids, px, xy, vel, length, new_px, counts) -> TrackFrame:
+    # 4. and bookkeeping --------------------------------------------------------------------
+    def _assemble(self, stamp_s, ids, px, xy, vel, length, new_px, counts, is_kf, parallax) -> TrackFrame:
         n_new = len(new_px)
         new_ids = np.arange(self._next_id, self._next_id + n_new, dtype=np.int64)
         self._next_id += n_new
@@ -289,23 +329,23 @@ class FeatureTracker:
         is_new = np.concatenate([np.zeros(len(ids), bool), np.ones(n_new, bool)])
         velocity = np.concatenate([vel, np.zeros((n_new, 2))])
         counts["new"] = n_new
-        is_kf, parallax = self._keyframe(ids, xy)
-        if is_kf:
-            self._kf_xy = {int(i): p for i, p in zip(self._ids, self._xy)}
+        if is_kf:                                            # ids are ascending: searchable
+            self._kf_ids, self._kf_xy = self._ids.copy(), self._xy.copy()
             self._kf_count = len(self._ids)
         return TrackFrame(float(stamp_s), self._frame_index, self._ids.copy(), self._px.copy(), self._xy.copy(),
                           velocity, self._len.copy(), is_new, is_kf, parallax, counts)
 
     def _keyframe(self, ids: np.ndarray, xy: np.ndarray) -> tuple[bool, float]:
-        """Keyframe rules (module docstring, step 5) on the tracks kept from the previous frame."""
-        if not self._kf_xy:
+        """Keyframe rules (module docstring, step 4) on the tracks kept from the previous frame."""
+        if self._kf_count == 0:
             return True, 0.0
-        shared = [k for k, i in enumerate(ids) if int(i) in self._kf_xy]
-        if not shared:
+        pos = np.minimum(np.searchsorted(self._kf_ids, ids), len(self._kf_ids) - 1)
+        shared = np.flatnonzero(self._kf_ids[pos] == ids) if len(ids) else np.zeros(0, np.int64)
+        if not shared.size:
             return True, float("inf")
-        kf = np.array([self._kf_xy[int(ids[k])] for k in shared])
+        kf = self._kf_xy[pos[shared]]
         parallax = float(np.mean(np.linalg.norm(xy[shared] - kf, axis=1)) * self.camera.focal_px)
-        few = len(shared) < self.cfg.keyframe_min_tracked_ratio * self._kf_count
+        few = shared.size < self.cfg.keyframe_min_tracked_ratio * self._kf_count
         return bool(parallax >= self.cfg.keyframe_parallax_px or few), parallax
 
 
