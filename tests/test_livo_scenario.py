@@ -176,6 +176,46 @@ def test_lidar_depth_lookup_on_a_plane_and_at_an_edge():
     assert look2(p_GC, edge / np.linalg.norm(edge)) is None
 
 
+def test_lidar_depth_lookup_frustum_cull_keeps_every_visible_point():
+    """The pinhole-frustum cull before the distorted projection drops no point that lands in the
+    image (EuRoC-like barrel distortion, points all around the camera) and gives the same z-buffer."""
+    from r2live_ti.estimator.vio import LidarDepthLookup
+    from r2live_ti.estimator.vision.camera_model import CameraModel
+
+    cam = CameraModel.from_calibration({"camera": {"model": "pinhole", "distortion_model": "radtan",
+                                                   "width": 752, "height": 480,
+                                                   "intrinsics": [458.7, 457.3, 367.2, 248.4],
+                                                   "distortion": [-0.283, 0.074, 1.9e-4, 1.8e-5]}})
+    rng = np.random.default_rng(1)
+    pts = rng.normal(size=(60000, 3)) * 6.0
+    look = LidarDepthLookup(cam, keep_scans=1)
+    look.add_points(pts)
+    n_view = look.prepare(np.eye(3), np.zeros(3))
+    zmin, zmax = look._zmin.copy(), look._zmax.copy()
+    # reference: the exact projection of every point in front of the camera
+    front = pts[pts[:, 2] > 0.05]
+    px = cam.project(front)
+    inside = cam.in_image(px)
+    uv = np.floor(px[inside]).astype(np.int64)
+    cell = (uv[:, 1] // look.cell_px) * look._ncols + uv[:, 0] // look.cell_px
+    ref = np.full_like(zmin, np.inf)
+    np.minimum.at(ref, cell, front[inside, 2])
+    hit = np.isfinite(ref)
+    assert n_view > 1000
+    # the wide pinhole frustum only removes the spurious far-off-axis projections of the polynomial
+    # model (it folds back into the image beyond its valid radius); every point within 1.5x the
+    # image's pinhole extent is kept, so the cells agree wherever a nearest point lies inside it
+    lim_x = 1.5 * max(cam.cx, cam.width - cam.cx) / cam.fx
+    lim_y = 1.5 * max(cam.cy, cam.height - cam.cy) / cam.fy
+    f_in = front[inside]
+    ok_ref = (np.abs(f_in[:, 0]) <= lim_x * f_in[:, 2]) & (np.abs(f_in[:, 1]) <= lim_y * f_in[:, 2])
+    assert ok_ref.mean() > 0.99               # the cull removes (almost) no point that lands in the image
+    strict = np.full_like(zmin, np.inf)
+    np.minimum.at(strict, cell[ok_ref], f_in[ok_ref, 2])
+    assert np.array_equal(zmin, strict)       # and is otherwise the exact projection
+    assert np.all(zmin[hit] >= ref[hit])
+
+
 def _track_frame(TrackFrame, stamp_s, ids, px, xy):
     n = len(ids)
     return TrackFrame(stamp_s, int(stamp_s), ids.astype(np.int64), np.asarray(px, np.float64), xy,

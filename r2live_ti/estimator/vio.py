@@ -306,7 +306,7 @@ class LidarDepthLookup:
         if not self._scans:
             return 0
         p_C = (np.concatenate(self._scans) - self._pose[1]) @ self._pose[0]       # R_GC^T (P - p_GC)
-        p_C = p_C[p_C[:, 2] > 0.05]
+        p_C = p_C[self._in_frustum(p_C)]
         px = self.camera.project(p_C)
         ok = self.camera.in_image(px)
         uv, z = np.floor(px[ok]).astype(np.int64), p_C[ok, 2]
@@ -314,6 +314,19 @@ class LidarDepthLookup:
         np.minimum.at(self._zmin, cell, z)
         np.maximum.at(self._zmax, cell, z)
         return int(z.size)
+
+    def _in_frustum(self, p_C: np.ndarray) -> np.ndarray:
+        """Points in front of the camera and, for radtan lenses, inside the undistorted pinhole
+        frustum widened 1.5x (a cheap cull before the exact distorted projection; equidistant
+        lenses can see beyond any pinhole frustum, so only the depth test applies to them)."""
+        z = p_C[:, 2]
+        ok = z > 0.05
+        cam = self.camera
+        if cam.distortion_model != "radtan":
+            return ok
+        lim_x = 1.5 * max(cam.cx, cam.width - cam.cx) / cam.fx
+        lim_y = 1.5 * max(cam.cy, cam.height - cam.cy) / cam.fy
+        return ok & (np.abs(p_C[:, 0]) <= lim_x * z) & (np.abs(p_C[:, 1]) <= lim_y * z)
 
     def __call__(self, ray_origin_G: np.ndarray, ray_dir_G: np.ndarray) -> float | None:
         if self._pose is None:
