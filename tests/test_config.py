@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 import yaml
@@ -97,3 +98,21 @@ def test_sections_are_frozen_and_replace_validates():
 def test_dump_is_safe_yaml_with_lists():
     d = yaml.safe_load(C.dump_yaml())
     assert d["lidar"]["extrinsic_R_IL"] == [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+
+
+def test_shipped_presets_validate_and_only_override_what_they_say():
+    """Every preset under configs/ loads through the validator, and each key it sets differs from
+    the default (a preset repeating a default, or naming a renamed key, fails here)."""
+    import yaml
+
+    from r2live_ti.config import Config, load_config
+
+    presets = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
+    assert presets, "configs/ should ship at least one preset"
+    default = Config()
+    for p in presets:
+        cfg = load_config(p)
+        for section, values in yaml.safe_load(p.read_text()).items():
+            for key, value in values.items():
+                assert getattr(getattr(cfg, section), key) == value
+                assert getattr(getattr(default, section), key) != value, f"{p.name}: {section}.{key} is the default"
