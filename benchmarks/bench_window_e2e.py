@@ -178,7 +178,7 @@ def run_case(name: str, mode: str, path: Path, snap_s: float) -> dict:
     cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, **wk))
     from r2live_ti.estimator.window_worker import WindowIntegration
     WindowIntegration.keep_lidar_landmarks = m.get("keep_lidar")
-    WindowIntegration.apply_extrinsic = m.get("apply_extrinsic", True)
+    WindowIntegration.apply_extrinsic = m.get("apply_extrinsic", None)   # None: follow window.apply_extrinsic
     src = open_source(path)
     cal = resolve_calibration(src.calibration(), cfg)
     td_true = float(cal.get("camera_time_offset_s", 0.0))

@@ -179,7 +179,7 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class WindowConfig:
-    enabled: bool = param(True, "-", "run the sliding-window factor graph")
+    enabled: bool = param(False, "-", "run the sliding-window factor graph (R2LIVE Section V): turn on when the camera time offset t_d is unknown or suspect (building 90 s, true t_d 20 ms, started at 0: LIVO ATE 0.032 m and t_d within 2.2 ms vs 0.083 m without); with a calibrated t_d it does not help yet (0.026-0.029 m vs 0.015 m)")
     keyframes: int = param(10, "keyframes", "window size", min=2)
     max_iterations: int = param(8, "-", "Levenberg-Marquardt iterations per solve", min=1)
     huber_px: float = param(1.5, "px", "Huber threshold of the reprojection factors", min=0.0)
@@ -188,6 +188,7 @@ class WindowConfig:
     time_offset_max_change_s: float = param(0.05, "s", "the window's t_d estimate is clipped to the initial camera_time_offset_s +- this; the estimator's IMU lag grows by it so images stay in order as t_d moves", min=0.0)
     fix_lidar_poses: bool = param(False, "-", "hold the keyframe poses at the filter's (LiDAR-inertial) estimate as R2LIVE does; false = soft pose prior with the filter's 6x6 pose covariance, so the camera can correct them within that covariance")
     estimate_extrinsic: bool = param(True, "-", "estimate the camera-IMU extrinsic R_IC, p_IC in the window (prior: the filter's covariance or filter.init_ext_*_std)")
+    apply_extrinsic: bool = param(False, "-", "write the window's extrinsic estimate (and its covariance) back into the filter. Off by default: the window's R_IC is weakly observable over a 10-keyframe window and its covariance re-counts image information the filter already used (building 90 s LIVO ATE 0.047/0.033 m applied vs 0.026 m not, extrinsic error 0.4-0.7 deg vs 0.06-0.1 deg)")
     time_offset_prior_std_s: float = param(0.05, "s", "standard deviation of the prior on the camera time offset t_d (centred on the initial value)", min=1e-9)
     velocity_prior_std_m_s: float = param(0.1, "m/s", "prior std of the velocity of a keyframe without an incoming IMU factor (the first one)", min=1e-9)
     gyro_bias_prior_std: float = param(0.01, "rad/s", "prior std of the gyro bias of a keyframe without an incoming IMU factor", min=1e-12)

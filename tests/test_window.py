@@ -127,6 +127,31 @@ def test_time_offset_recovered_with_tight_lidar_poses():
         np.testing.assert_array_equal(k.p_GI, kin.state.p_GI)
 
 
+def test_held_extrinsic_follows_the_filter_and_time_offset_stays_unbiased():
+    """window.estimate_extrinsic off: the window uses each keyframe's R_IC/p_IC (the filter's
+    current extrinsic), not the stale one it was created with. With a 1 deg stale initial
+    extrinsic the t_d estimate is pulled off; with the keyframes' (true) extrinsic it is recovered."""
+    from r2live_ti.geometry import exp_so3
+
+    cfg = window_config(pixel_noise_px=0.5, keyframes=10, max_iterations=20, fix_lidar_poses=True,
+                        estimate_extrinsic=False)
+    sw = make_window(seed=5, config=cfg, td_true=0.02, td_used=0.0, pose_std=(1e-7, 1e-7), lm_std_m=0.3)
+    R_stale = R_IC_TRUE @ exp_so3(np.deg2rad([0.0, 1.0, 0.0]))
+    p_stale = P_IC_TRUE + np.array([0.02, 0.0, 0.0])
+    errs = {}
+    for given in (False, True):
+        w = SlidingWindow(cfg, CAMERA, R_stale, p_stale, sw.td_used, G_G)
+        for kf in sw.inputs:
+            w.add_keyframe(dataclasses.replace(kf, R_IC=R_IC_TRUE, p_IC=P_IC_TRUE) if given else kf, sw.landmarks)
+        res = w.solve()
+        np.testing.assert_array_equal(res.R_IC, R_IC_TRUE if given else R_stale)   # held, not estimated
+        np.testing.assert_array_equal(res.p_IC, P_IC_TRUE if given else p_stale)
+        errs[given] = abs(res.td_s - sw.td_true)
+        sd = np.sqrt(res.cov_globals[6, 6])
+    assert errs[True] < 3.5 * sd and errs[True] < 0.005
+    assert errs[False] > errs[True]
+
+
 def test_outliers_are_gated_and_downweighted():
     cfg = window_config(pixel_noise_px=0.5, keyframes=6, max_iterations=15)
     sw = make_window(seed=6, K=6, n_landmarks=60, config=cfg, pose_std=(0.002, 0.01), lm_std_m=0.2,

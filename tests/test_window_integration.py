@@ -187,8 +187,13 @@ def _frontend():
     return SimpleNamespace(landmarks=mgr, time_offset_s=0.0), kf_poses
 
 
+def _cfg_window(**kw):
+    cfg = Config()
+    return dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, **kw))
+
+
 def test_apply_updates_existing_landmarks_extrinsic_td_and_keyframe_poses():
-    win = _integration()
+    win = _integration(_cfg_window(apply_extrinsic=True))
     fe, kf_poses = _frontend()
     nav = NavState.identity(1.0)
     fs = FilterState(nav, initial_covariance(0.1, 0.1, 0.1, 0.01, 0.01, 0.01, 0.01))
@@ -209,6 +214,25 @@ def test_apply_updates_existing_landmarks_extrinsic_td_and_keyframe_poses():
     np.testing.assert_allclose(p, [12.1, 0, 0])
     assert {"window_solve", "window_apply"} <= set(timings) and health["window_iterations"] == 3
     assert win.apply(fs, fe)[0] == {}                                            # nothing new
+
+
+def test_apply_keeps_the_filter_extrinsic_by_default():
+    """window.apply_extrinsic off (default): t_d and landmarks are applied, the filter's extrinsic
+    mean and covariance stay what the filter estimated (no double-counted window information)."""
+    assert Config().window.apply_extrinsic is False
+    win = _integration()
+    fe, _ = _frontend()
+    R_IC0 = exp_so3(np.array([0.002, -0.001, 0.003]))
+    nav = NavState.identity(1.0).with_(R_IC=R_IC0, p_IC=np.array([0.05, 0.0, -0.02]))
+    fs = FilterState(nav, initial_covariance(0.1, 0.1, 0.1, 0.01, 0.01, 0.01, 0.01))
+    P0 = fs.P.copy()
+    win.runner.submit(_kf(0), {})
+    win.apply(fs, fe)
+    np.testing.assert_array_equal(fs.nav.R_IC, R_IC0)
+    np.testing.assert_array_equal(fs.nav.p_IC, [0.05, 0.0, -0.02])
+    np.testing.assert_array_equal(fs.P, P0)
+    assert np.isclose(fe.time_offset_s, 0.021)                                   # t_d still applied
+    np.testing.assert_array_equal(fe.landmarks.landmarks[1].P_G, [1.0, 2, 3])   # landmarks still applied
 
 
 def test_apply_clips_td_to_the_lag_margin():
@@ -322,8 +346,9 @@ def test_threaded_window_applies_results_consistently(td_recording):
                 res, _ = got
                 win.runner.last_got = None
                 checks["applied"] += 1
-                if not (np.array_equal(fs.nav.R_IC, res.R_IC) and np.array_equal(fs.nav.p_IC, res.p_IC)):
-                    checks["bad"].append("extrinsic")
+                same = np.array_equal(fs.nav.R_IC, res.R_IC) and np.array_equal(fs.nav.p_IC, res.p_IC)
+                if win.cfg.window.apply_extrinsic and not same:       # applied only with window.apply_extrinsic
+                    checks["bad"].append("extrinsic")                 # (off: test_apply_keeps_the_filter_extrinsic_by_default)
                 td = float(np.clip(res.td_s, win.td0_s - win.max_td_change_s, win.td0_s + win.max_td_change_s))
                 if h.vio.time_offset_s != td:
                     checks["bad"].append("td")

@@ -72,6 +72,8 @@ class KeyframeInput:
     vel_xy: np.ndarray
     td_used_s: float
     preint: Preintegration | None = None
+    R_IC: np.ndarray | None = None           # the filter's extrinsic at the keyframe (used when the
+    p_IC: np.ndarray | None = None           # window does not estimate it: window.estimate_extrinsic off)
 
 
 @dataclass
@@ -176,7 +178,14 @@ class SlidingWindow:
     def add_keyframe(self, kf: KeyframeInput, landmarks: dict) -> None:
         """Append a keyframe; `landmarks` {id: (P_G (3,), cov_G (3, 3)[, full_prior])} from the
         front end: initial values and priors of new landmarks, refreshed priors of known ones.
-        Marginalises the oldest keyframe when the window exceeds window.keyframes."""
+        Marginalises the oldest keyframe when the window exceeds window.keyframes. With
+        window.estimate_extrinsic off, the window holds the keyframe's R_IC/p_IC (the filter's
+        current extrinsic, the one its poses and landmarks are consistent with) when given, not
+        the initial one: a stale extrinsic biases t_d (building 90 s: +4.2 ms)."""
+        if not self.cfg.estimate_extrinsic and kf.R_IC is not None and kf.p_IC is not None:
+            R_IC, p_IC = np.asarray(kf.R_IC, np.float64).reshape(3, 3), np.asarray(kf.p_IC, np.float64).reshape(3)
+            if np.all(np.isfinite(R_IC)) and np.all(np.isfinite(p_IC)):
+                self.R_IC, self.p_IC = R_IC.copy(), p_IC.copy()
         self._kfs.append(self._make_keyframe(kf))
         self._merge_landmarks(landmarks)
         while len(self._kfs) > int(self.cfg.keyframes):

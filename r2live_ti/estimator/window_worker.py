@@ -27,7 +27,8 @@ Runner modes (config.window.threaded):
 
 Applying a result: refined landmarks (by id, only those the LandmarkManager still holds with a
 position) and the window's keyframe poses into the LandmarkManager; the extrinsic into the filter
-mean (and its covariance blocks from cov_globals when the filter estimates the extrinsic); t_d into
+mean (and its covariance blocks from cov_globals when the filter estimates the extrinsic) only with
+window.apply_extrinsic (off by default, see config); t_d into
 the front end's `time_offset_s` (clipped to the initial value +- window.time_offset_max_change_s,
 which the estimator's IMU lag covers, see CameraUpdateHandler.max_delay_s).
 
@@ -236,7 +237,9 @@ class WindowIntegration:
     """Keyframe snapshots + runner + applying results (see the module docstring)."""
 
     keep_lidar_landmarks: bool | None = None    # None: follow camera.depth_prior_over_triangulation
-    apply_extrinsic: bool = True                # False: the filter keeps its own extrinsic (ablation)
+    apply_extrinsic: bool | None = None         # None: follow window.apply_extrinsic (False: the filter keeps its own)
+    apply_landmarks: bool = True                # False: the front end keeps its own landmarks (ablation)
+    apply_keyframe_poses: bool = True           # False: triangulation keeps the filter's poses (ablation)
 
     def __init__(self, config: Config, window, imu_config: ImuConfig, td0_s: float):
         from .preintegration import ImuNoise  # noqa: PLC0415 - W1's module
@@ -305,7 +308,8 @@ class WindowIntegration:
             if dt.size:
                 preint.integrate_many(dt, g, a)
         kf = KeyframeInput(frame_index=p.frame_index, state=state, cov_pose=p.cov_pose, ids=p.ids, xy=p.xy,
-                           vel_xy=p.vel_xy, td_used_s=p.td_used_s, preint=preint)
+                           vel_xy=p.vel_xy, td_used_s=p.td_used_s, preint=preint,
+                           R_IC=np.array(nav.R_IC), p_IC=np.array(nav.p_IC))
         self._prev = p
         self.imu.drop_before(p.t_s)
         self.runner.submit(kf, p.landmarks)
@@ -321,9 +325,10 @@ class WindowIntegration:
         if got is None:
             return {}, health
         res, frames = got
-        n_lm = self._apply_landmarks(res, frontend.landmarks)
+        n_lm = self._apply_landmarks(res, frontend.landmarks) if self.apply_landmarks else 0
         self._apply_extrinsic(fs, res)
-        self._apply_keyframe_poses(res, frames, fs.nav, frontend.landmarks)
+        if self.apply_keyframe_poses:
+            self._apply_keyframe_poses(res, frames, fs.nav, frontend.landmarks)
         if getattr(self.cfg.window, "estimate_time_offset", True) and np.isfinite(res.td_s):
             frontend.time_offset_s = float(np.clip(res.td_s, self.td0_s - self.max_td_change_s,
                                                    self.td0_s + self.max_td_change_s))
@@ -356,9 +361,13 @@ class WindowIntegration:
         return n
 
     def _apply_extrinsic(self, fs, res) -> None:
-        """Only when the window estimates the extrinsic (window.estimate_extrinsic)."""
+        """Only when the window estimates the extrinsic and window.apply_extrinsic (or the class
+        override `apply_extrinsic`) says to feed it back; otherwise the filter keeps its own."""
         R_IC, p_IC = np.asarray(res.R_IC, np.float64), np.asarray(res.p_IC, np.float64)
-        if not self.apply_extrinsic or not getattr(self.cfg.window, "estimate_extrinsic", True) or not (
+        apply = self.apply_extrinsic
+        if apply is None:
+            apply = bool(getattr(self.cfg.window, "apply_extrinsic", False))
+        if not apply or not getattr(self.cfg.window, "estimate_extrinsic", True) or not (
                 np.all(np.isfinite(R_IC)) and np.all(np.isfinite(p_IC))):
             return
         fs.set_nav(fs.nav.with_(R_IC=R_IC, p_IC=p_IC))
