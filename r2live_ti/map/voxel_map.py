@@ -125,7 +125,9 @@ def _require_taichi():
 
 
 REBUILD_TABLE_FRAC = 0.5  # rebuild the hash table when live + tombstones + batch > this * slots
-CPU_CHUNKS = 256          # reduction chunks of the fused pass on the CPU (2-16 threads)
+CPU_CHUNKS = 1024         # reduction chunks of the fused pass on the CPU: Taichi 1.7's CPU range-for
+                          # runs a loop of a few hundred iterations on one thread (20k points, 2 threads:
+                          # 254 chunks 7.7 ms, 1000 chunks 3.9 ms; 1 thread 7.1-7.3 ms for any count)
 GPU_POINTS_PER_CHUNK = 4  # ... and points per chunk (thread) on GPUs
 
 
@@ -299,7 +301,7 @@ class TaichiVoxelMap:
         return dist, pts
 
     def _chunks(self, m: int) -> tuple[int, int]:
-        n_chunks = -(-m // GPU_POINTS_PER_CHUNK) if self._gpu else min(CPU_CHUNKS, max(1, -(-m // 32)))
+        n_chunks = -(-m // GPU_POINTS_PER_CHUNK) if self._gpu else min(CPU_CHUNKS, max(1, -(-m // 16)))
         chunk = -(-m // n_chunks)
         n_chunks = -(-m // chunk)
         if n_chunks > self._partial.shape[0]:  # geometric growth of the partial sums
