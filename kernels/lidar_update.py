@@ -29,8 +29,8 @@ import math
 
 import taichi as ti
 
-from .voxel_hash import (OFFSETS_7, box_gap2, find_voxel, knn_topk, nd_f32_2, nd_f32_3, nd_f64_1, nd_f64_2,
-                         nd_i32_1, nd_i32_2)
+from .voxel_hash import (OFFSETS_7, box_gap2, find_voxel, knn_topk, merge_pool_voxel, nd_f32_2, nd_f32_3,
+                         nd_f64_1, nd_f64_2, nd_i32_1, nd_i32_2)
 
 # layout of the parameter array prm (f64)
 P_R, P_T, P_O = 0, 9, 12            # R_GI row-major (9), p_GI (3), LiDAR origin in I (3)
@@ -154,22 +154,7 @@ def knn7_cached(pcount: ti.template(), ppts: ti.template(), pk, n_slots: ti.i32,
         pi = pk[o]
         if pi >= 0 and box_gap2(qx, qy, qz, kx, ky, kz, voxel_size_m,
                                 OFFSETS_7[o][0], OFFSETS_7[o][1], OFFSETS_7[o][2]) <= lim:
-            base = pi * n_slots
-            for j in range(pcount[pi]):
-                dx = ppts[base + j, 0] - fx
-                dy = ppts[base + j, 1] - fy
-                dz = ppts[base + j, 2] - fz
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < bd[K - 1]:  # stable, branchless insertion (as voxel_hash.scan_voxel)
-                    idx = base + j
-                    for r in ti.static(range(K - 1, 0, -1)):
-                        up = bd[r - 1] > d2
-                        here = bd[r] > d2
-                        bd[r] = ti.select(up, bd[r - 1], ti.select(here, d2, bd[r]))
-                        bi[r] = ti.select(up, bi[r - 1], ti.select(here, idx, bi[r]))
-                    here0 = bd[0] > d2
-                    bd[0] = ti.select(here0, d2, bd[0])
-                    bi[0] = ti.select(here0, idx, bi[0])
+            bd, bi = merge_pool_voxel(pcount, ppts, pi, n_slots, fx, fy, fz, bd, bi, K)
     return bd, bi
 
 

@@ -272,6 +272,30 @@ def box_gap2(qx: ti.f64, qy: ti.f64, qz: ti.f64, kx: ti.i32, ky: ti.i32, kz: ti.
 
 
 @ti.func
+def merge_pool_voxel(pcount: ti.template(), ppts: ti.template(), pi, n_slots: ti.i32,
+                     fx: ti.f32, fy: ti.f32, fz: ti.f32, bd, bi, K: ti.template()):
+    """Merge the points of pool voxel `pi` into the sorted top-K (bd f32, bi) of the f32 query
+    (fx, fy, fz); returns the new pair. Stable, branchless insertion: equal distances keep order."""
+    base = pi * n_slots
+    for j in range(pcount[pi]):
+        dx = ppts[base + j, 0] - fx
+        dy = ppts[base + j, 1] - fy
+        dz = ppts[base + j, 2] - fz
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < bd[K - 1]:
+            idx = base + j
+            for r in ti.static(range(K - 1, 0, -1)):
+                up = bd[r - 1] > d2
+                here = bd[r] > d2
+                bd[r] = ti.select(up, bd[r - 1], ti.select(here, d2, bd[r]))
+                bi[r] = ti.select(up, bi[r - 1], ti.select(here, idx, bi[r]))
+            here0 = bd[0] > d2
+            bd[0] = ti.select(here0, d2, bd[0])
+            bi[0] = ti.select(here0, idx, bi[0])
+    return bd, bi
+
+
+@ti.func
 def scan_voxel(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), tmask: ti.i32,
                n_slots: ti.i32, voxel_size_m: ti.f64, qx: ti.f64, qy: ti.f64, qz: ti.f64,
                kx: ti.i32, ky: ti.i32, kz: ti.i32, ox: ti.i32, oy: ti.i32, oz: ti.i32,
@@ -284,23 +308,7 @@ def scan_voxel(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), t
     if box_gap2(qx, qy, qz, kx, ky, kz, voxel_size_m, ox, oy, oz) <= lim:
         pi = find_voxel(tab, tmask, kx + ox, ky + oy, kz + oz)
         if pi >= 0:
-            base = pi * n_slots
-            fx, fy, fz = ti.f32(qx), ti.f32(qy), ti.f32(qz)
-            for j in range(pcount[pi]):
-                dx = ppts[base + j, 0] - fx
-                dy = ppts[base + j, 1] - fy
-                dz = ppts[base + j, 2] - fz
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < bd[K - 1]:  # stable, branchless insertion: equal distances keep order
-                    idx = base + j
-                    for r in ti.static(range(K - 1, 0, -1)):
-                        up = bd[r - 1] > d2
-                        here = bd[r] > d2
-                        bd[r] = ti.select(up, bd[r - 1], ti.select(here, d2, bd[r]))
-                        bi[r] = ti.select(up, bi[r - 1], ti.select(here, idx, bi[r]))
-                    here0 = bd[0] > d2
-                    bd[0] = ti.select(here0, d2, bd[0])
-                    bi[0] = ti.select(here0, idx, bi[0])
+            bd, bi = merge_pool_voxel(pcount, ppts, pi, n_slots, ti.f32(qx), ti.f32(qy), ti.f32(qz), bd, bi, K)
     return bd, bi
 
 
