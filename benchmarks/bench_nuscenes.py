@@ -49,7 +49,7 @@ from r2live_ti.map import VoxelMap  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 # one definition of the road-plane check, shared with the test that asserts it
-from test_map_nuscenes import (clean_step, height_mismatch, road_corrected_poses,  # noqa: E402
+from test_map_nuscenes import (clean_step, height_mismatch, register, road_corrected_poses,  # noqa: E402
                                road_plane)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes_lidar_keyframes_0_19"
@@ -106,16 +106,6 @@ def deskew(points, t_s, omega, v, target_s):
 
 
 # ---- registration ---------------------------------------------------------------------------------
-
-def register(vmap, q, R, p, iters=20):
-    for _ in range(iters):
-        ne = vmap.lidar_normal_equations(q, R, p)
-        dx = -np.linalg.solve(ne.A, ne.b)
-        R, p = R @ exp_so3(dx[:3]), p + dx[3:]
-        if np.abs(dx).max() < 1e-4:
-            break
-    return R, p
-
 
 def bootstrap_twist(cfg, poses, scan0, scan1, zero):
     """Twist of scan 0 without the reference motion: register scan 1 to scan 0 (both deskewed with
