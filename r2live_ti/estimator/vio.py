@@ -262,6 +262,18 @@ class VisualFrontEnd:
         return rgb_out, mask
 
 
+def _ray_in_camera(pose, ray_origin_G, ray_dir_G) -> np.ndarray | None:
+    """The ray direction in the camera frame of `pose` = (R_GC, p_GC), or None when there is no
+    pose, the ray starts elsewhere (the lookup was prepared for another pose) or points backwards."""
+    if pose is None:
+        return None
+    R_GC, p_GC = pose
+    if np.linalg.norm(np.asarray(ray_origin_G) - p_GC) > 1e-6:
+        return None
+    u_C = R_GC.T @ np.asarray(ray_dir_G, np.float64)
+    return u_C if u_C[2] > 1e-6 else None
+
+
 class LidarDepthLookup:
     """LiDAR-map depth prior for new landmarks (Section IV-H: visual landmarks on the LiDAR map).
 
@@ -329,13 +341,8 @@ class LidarDepthLookup:
         return ok & (np.abs(p_C[:, 0]) <= lim_x * z) & (np.abs(p_C[:, 1]) <= lim_y * z)
 
     def __call__(self, ray_origin_G: np.ndarray, ray_dir_G: np.ndarray) -> float | None:
-        if self._pose is None:
-            return None
-        R_GC, p_GC = self._pose
-        if np.linalg.norm(np.asarray(ray_origin_G) - p_GC) > 1e-6:    # prepared for another pose
-            return None
-        u_C = R_GC.T @ np.asarray(ray_dir_G, np.float64)
-        if u_C[2] <= 1e-6:
+        u_C = _ray_in_camera(self._pose, ray_origin_G, ray_dir_G)
+        if u_C is None:
             return None
         px = self.camera.project(u_C[None] / u_C[2])
         if not bool(self.camera.in_image(px)[0]):
@@ -421,13 +428,8 @@ class StereoDepthLookup:
         return int(ok.sum())
 
     def __call__(self, ray_origin_G: np.ndarray, ray_dir_G: np.ndarray) -> float | None:
-        if self._pose is None or self._depth.size == 0:
-            return None
-        R_GC, p_GC = self._pose
-        if np.linalg.norm(np.asarray(ray_origin_G) - p_GC) > 1e-6:       # prepared for another pose
-            return None
-        u_C = R_GC.T @ np.asarray(ray_dir_G, np.float64)
-        if u_C[2] <= 1e-6:
+        u_C = _ray_in_camera(self._pose, ray_origin_G, ray_dir_G) if self._depth.size else None
+        if u_C is None:
             return None
         k = int(np.argmin(np.sum((self._xy - u_C[:2] / u_C[2]) ** 2, axis=1)))
         if np.sum((self._xy[k] - u_C[:2] / u_C[2]) ** 2) > 1e-12:
