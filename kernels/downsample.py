@@ -21,6 +21,8 @@ and a hash table key -> id of T = 2^ceil(log2(2N)) slots, all reused between sca
 """
 import taichi as ti
 
+from .voxel_hash import nd_f32_2, nd_i32_1, nd_i32_2
+
 EMPTY = -1
 FRAC_BITS = 10
 FRAC_SCALE = 1 << FRAC_BITS
@@ -28,9 +30,6 @@ KEY_BIAS = 1 << 20
 I64_MAX = 9223372036854775807
 I32_MAX = 2147483647
 
-nd_f32_2 = ti.types.ndarray(dtype=ti.f32, ndim=2)
-nd_i32_1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
-nd_i32_2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
 nd_i64_1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 nd_i64_2 = ti.types.ndarray(dtype=ti.i64, ndim=2)
 

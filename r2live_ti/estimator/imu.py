@@ -65,14 +65,18 @@ def _exp_jr3(r) -> tuple[np.ndarray, np.ndarray]:
     their vectorisation overhead. Taylor series below 1e-4 rad."""
     K = _skew3(r)
     K2 = K @ K
-    t2 = float(r[0]) ** 2 + float(r[1]) ** 2 + float(r[2]) ** 2
-    if t2 < 1e-8:
-        A, B, C = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0, 1.0 / 6.0 - t2 / 120.0
-    else:
-        t = math.sqrt(t2)
-        s, c = math.sin(t), math.cos(t)
-        A, B, C = s / t, (1.0 - c) / t2, (t - s) / (t2 * t)
+    A, B, C = _so3_series(float(r[0]) ** 2 + float(r[1]) ** 2 + float(r[2]) ** 2)
     return _I3 + A * K + B * K2, _I3 - B * K + C * K2
+
+
+def _so3_series(t2: float) -> tuple[float, float, float]:
+    """(sin t / t, (1 - cos t) / t^2, (t - sin t) / t^3) for t^2 = |r|^2: Exp(r) = I + A K + B K^2,
+    J_r(r) = I - B K + C K^2 with K = [r]x. Taylor series below 1e-4 rad."""
+    if t2 < 1e-8:
+        return 1.0 - t2 / 6.0, 0.5 - t2 / 24.0, 1.0 / 6.0 - t2 / 120.0
+    t = math.sqrt(t2)
+    s, c = math.sin(t), math.cos(t)
+    return s / t, (1.0 - c) / t2, (t - s) / (t2 * t)
 
 
 _EYE21 = np.eye(DIM)
@@ -86,12 +90,7 @@ def _exp_jr_half_full(r) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     t2 = x * x + y * y + z * z
     coef = []
     for sc, tt2 in ((0.5, 0.25 * t2), (1.0, t2)):
-        if tt2 < 1e-8:
-            A, B, C = 1.0 - tt2 / 6.0, 0.5 - tt2 / 24.0, 1.0 / 6.0 - tt2 / 120.0
-        else:
-            t = math.sqrt(tt2)
-            sn, c = math.sin(t), math.cos(t)
-            A, B, C = sn / t, (1.0 - c) / tt2, (t - sn) / (tt2 * t)
+        A, B, C = _so3_series(tt2)
         s2 = sc * sc
         for b, c2 in ((A * sc, B * s2), (-B * sc, C * s2)):   # Exp, then J_r
             coef.append((1.0 - c2 * t2, b, c2))
