@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import EstimatorError
-from ..geometry.so3 import exp_so3, jr_inv, log_so3, normalize_rotation
+from ..geometry.so3 import exp_so3, jr_inv, log_so3, normalize_rotation, skew
 from .imu import _exp_jr3, _skew3  # fast single-vector Exp/J_r and [v]x (tested against geometry)
 
 log = logging.getLogger(__name__)
@@ -110,14 +110,6 @@ class KeyframeState:
         return out
 
 
-def _skew_batch(v: np.ndarray) -> np.ndarray:
-    """[v]x for (n,3) -> (n,3,3) (index assignment; cheaper than geometry.skew's stacks)."""
-    K = np.zeros(v.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return K
-
-
 def _exp_jr_batch(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(Exp(r), J_r(r)) for (n,3) rotation vectors, sharing [r]x and [r]x^2; same formulas as
     geometry.exp_so3 / jr (Rodrigues; Taylor series of (t - sin t)/t^3 below 0.05 rad)."""
@@ -128,7 +120,7 @@ def _exp_jr_batch(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     small = t < 0.05
     ts = np.where(small, 1.0, t)
     C = np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (ts - np.sin(ts)) / (ts * ts * ts))
-    K = _skew_batch(r)
+    K = skew(r)
     K2 = K @ K
     BK = B[:, None, None] * K
     return _I3 + A[:, None, None] * K + B[:, None, None] * K2, _I3 - BK + C[:, None, None] * K2
@@ -143,7 +135,7 @@ def _step_matrices(dR: np.ndarray, w: np.ndarray, a: np.ndarray, dt: np.ndarray,
     Eh, Jh = _exp_jr_batch(0.5 * w * dt[:, None])
     RE = dR @ Eh
     dtm = dt[:, None, None]
-    Ka = _skew_batch(a)
+    Ka = skew(a)
     v_r = -dtm * (RE @ Ka @ np.swapaxes(Eh, -1, -2))   # -dR [E a]x dt
     v_g = (0.5 * dtm * dtm) * (RE @ Ka @ Jh)            # dR E [a]x Jh dt^2 / 2
     v_a = -dtm * RE                                     # -dR E dt

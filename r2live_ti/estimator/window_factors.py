@@ -41,22 +41,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import EstimatorError
-from ..geometry.so3 import exp_so3, jr, jr_inv, log_so3
+from ..geometry.so3 import exp_so3, jr, jr_inv, log_so3, skew
 
-__all__ = ["skew_batch", "reprojection_factor", "huber_weights", "huber_cost", "sqrt_information",
+__all__ = ["reprojection_factor", "huber_weights", "huber_cost", "sqrt_information",
            "PosePrior", "LinearPrior", "inv3_batch", "ReprojectionTerms", "ImuEdges",
            "imu_edges_linearize"]
 
 _MIN_Z = 1e-9
-
-
-def skew_batch(v: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) cross-product matrices [v]x."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
 
 
 def inv3_batch(M: np.ndarray) -> np.ndarray:
@@ -160,11 +151,11 @@ def imu_edges_linearize(E: "ImuEdges", Ri, pi, vi, bgi, bai, Rj, pj, vj, bgj, ba
     Ji[:, 0:3, 0:3] = -Jinv @ np.transpose(Rj, (0, 2, 1)) @ Ri
     Ji[:, 0:3, 9:12] = -Jinv @ np.transpose(M, (0, 2, 1)) @ Jr_phi @ E.J_R_bg
     Jj[:, 0:3, 0:3] = Jinv
-    Ji[:, 3:6, 0:3] = skew_batch(u_p)
+    Ji[:, 3:6, 0:3] = skew(u_p)
     Ji[:, 3:6, 3:6], Ji[:, 3:6, 6:9] = -Rt, -Rt * T[:, :, None]
     Ji[:, 3:6, 9:12], Ji[:, 3:6, 12:15] = -E.J_p_bg, -E.J_p_ba
     Jj[:, 3:6, 3:6] = Rt
-    Ji[:, 6:9, 0:3] = skew_batch(u_v)
+    Ji[:, 6:9, 0:3] = skew(u_v)
     Ji[:, 6:9, 6:9] = -Rt
     Ji[:, 6:9, 9:12], Ji[:, 6:9, 12:15] = -E.J_v_bg, -E.J_v_ba
     Jj[:, 6:9, 6:9] = Rt

@@ -43,9 +43,10 @@ def _mat3(M) -> np.ndarray:
 def skew(v) -> np.ndarray:
     """[v]x, the 3x3 cross-product matrix: skew(a) @ b == cross(a, b). (..., 3) -> (..., 3, 3)."""
     v = _vec3(v)
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    o = np.zeros_like(x)
-    return np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2)
+    K = np.zeros(v.shape[:-1] + (3, 3))    # index assignment: cheaper than stacking on batches
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return K
 
 
 def vee(M) -> np.ndarray:

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...errors import EstimatorError
+from ...geometry.so3 import skew
 from ..esikf import NormalEquations
 from ..state import NavState, indices
 from ..vision.camera_model import CameraModel
@@ -60,15 +61,6 @@ log = logging.getLogger(__name__)
 POSE_COLS = indices(("r_GI", "p_GI"))
 FULL_COLS = indices(("r_GI", "p_GI", "r_IC", "p_IC"))
 CHI2_95_2DOF = 5.991464547107979
-
-
-def _skew_batch(v: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) cross-product matrices [v]x."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
 
 
 def _inv2(S: np.ndarray) -> np.ndarray:
@@ -95,9 +87,9 @@ def reprojection_jacobians(camera: CameraModel, P_G: np.ndarray, R_GI: np.ndarra
     R_CI = R_IC.T
     R_CG = R_CI @ R_GI.T
     H = np.empty((P_G.shape[0], 2, 12))
-    H[:, :, 0:3] = J @ (R_CI @ _skew_batch(p_I))   # eq. (17), dr_GI
+    H[:, :, 0:3] = J @ (R_CI @ skew(p_I))   # eq. (17), dr_GI
     H[:, :, 3:6] = -(J @ R_CG)                     # dp_GI
-    H[:, :, 6:9] = J @ _skew_batch(p_C)            # dr_IC
+    H[:, :, 6:9] = J @ skew(p_C)            # dr_IC
     H[:, :, 9:12] = -(J @ R_CI)                    # dp_IC
     F = J @ R_CG                                   # eq. (18), d e / d P_G
     return px, p_C, H, F
@@ -120,7 +112,7 @@ def anchored_points(anchors: LandmarkAnchors, R_IC: np.ndarray, p_IC: np.ndarray
     q_I = anchors.p_C @ R_IC.T + p_IC                                     # R_IC p_Ca + p_IC
     P_G = np.einsum("nij,nj->ni", anchors.R_GI, q_I) + anchors.p_GI
     J = np.empty((P_G.shape[0], 3, 6))
-    J[:, :, 0:3] = -(anchors.R_GI @ (R_IC @ _skew_batch(anchors.p_C)))   # right perturbation of R_IC
+    J[:, :, 0:3] = -(anchors.R_GI @ (R_IC @ skew(anchors.p_C)))   # right perturbation of R_IC
     J[:, :, 3:6] = anchors.R_GI
     return P_G, J
 
