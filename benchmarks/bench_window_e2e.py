@@ -173,12 +173,12 @@ def run_case(name: str, mode: str, path: Path, snap_s: float) -> dict:
     m = MODES[mode]
     cfg = Config()
     wk = dict(enabled=m["window"], threaded=m["threaded"])
-    if "fix_lidar_poses" in m:
-        wk["fix_lidar_poses"] = m["fix_lidar_poses"]
+    for key in ("fix_lidar_poses", "apply_extrinsic"):
+        if key in m:
+            wk[key] = m[key]
     cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, **wk))
     from r2live_ti.estimator.window_worker import WindowIntegration
     WindowIntegration.keep_lidar_landmarks = m.get("keep_lidar")
-    WindowIntegration.apply_extrinsic = m.get("apply_extrinsic", None)   # None: follow window.apply_extrinsic
     src = open_source(path)
     cal = resolve_calibration(src.calibration(), cfg)
     td_true = float(cal.get("camera_time_offset_s", 0.0))

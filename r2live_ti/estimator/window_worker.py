@@ -237,7 +237,6 @@ class WindowIntegration:
     """Keyframe snapshots + runner + applying results (see the module docstring)."""
 
     keep_lidar_landmarks: bool | None = None    # None: follow camera.depth_prior_over_triangulation
-    apply_extrinsic: bool | None = None         # None: follow window.apply_extrinsic (False: the filter keeps its own)
     apply_landmarks: bool = True                # False: the front end keeps its own landmarks (ablation)
     apply_keyframe_poses: bool = True           # False: triangulation keeps the filter's poses (ablation)
 
@@ -361,13 +360,11 @@ class WindowIntegration:
         return n
 
     def _apply_extrinsic(self, fs, res) -> None:
-        """Only when the window estimates the extrinsic and window.apply_extrinsic (or the class
-        override `apply_extrinsic`) says to feed it back; otherwise the filter keeps its own."""
+        """Only when the window estimates the extrinsic and window.apply_extrinsic says to feed it
+        back; otherwise the filter keeps its own."""
         R_IC, p_IC = np.asarray(res.R_IC, np.float64), np.asarray(res.p_IC, np.float64)
-        apply = self.apply_extrinsic
-        if apply is None:
-            apply = bool(getattr(self.cfg.window, "apply_extrinsic", False))
-        if not apply or not getattr(self.cfg.window, "estimate_extrinsic", True) or not (
+        w = self.cfg.window
+        if not w.apply_extrinsic or not w.estimate_extrinsic or not (
                 np.all(np.isfinite(R_IC)) and np.all(np.isfinite(p_IC))):
             return
         fs.set_nav(fs.nav.with_(R_IC=R_IC, p_IC=p_IC))
