@@ -44,7 +44,27 @@ def room(rng, n, half=15.0, height=5.0, noise=0.003):
 
 
 class Times(np.ndarray):
-    """Wall ms per call, with the process CPU ms per call attached (`.cpu`)."""
+    """Wall ms per call, with the process CPU ms per call attached (`.cpu`) and the CPU ms per
+    call of the busiest thread (`.busiest`, Linux only, else nan)."""
+
+
+def thread_cpu_ns() -> dict:
+    """{thread id: CPU ns run so far} of this process (Linux /proc schedstat; {} elsewhere)."""
+    out = {}
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            with open(f"/proc/self/task/{tid}/schedstat") as f:
+                out[tid] = int(f.read().split()[0])
+    except OSError:
+        return {}
+    return out
+
+
+def busiest_ms(before: dict, after: dict, calls: int) -> float:
+    """CPU ms per call of the thread that ran most between two `thread_cpu_ns` readings: a lower
+    bound of a call's wall time when every thread gets a core (wall >> this: waiting for one)."""
+    d = [after[k] - before.get(k, 0) for k in after]
+    return max(d) / calls * 1e-6 if d else float("nan")
 
 
 def timeit(fn, reps: int, warmup: int = 2) -> np.ndarray:
@@ -52,22 +72,26 @@ def timeit(fn, reps: int, warmup: int = 2) -> np.ndarray:
         fn()
     runtime.sync()
     wall, cpu = [], []
+    th0 = thread_cpu_ns()
     for _ in range(reps):
         c0, t0 = time.process_time(), time.perf_counter()
         fn()
         runtime.sync()
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
+    busiest = busiest_ms(th0, thread_cpu_ns(), reps)
     out = (np.array(wall) * 1e3).view(Times)
     out.cpu = np.array(cpu) * 1e3
+    out.busiest = busiest
     return out
 
 
 def row(stage, n, t_ti, t_ref, ref_name, parity):
     med_t, med_r = np.median(t_ti), np.median(t_ref)
     cpu = f"{np.median(t_ti.cpu):.2f}" if hasattr(t_ti, "cpu") else "-"
-    return (f"| {stage} | {n} | {med_t:.2f} | {np.percentile(t_ti, 95):.2f} | {cpu} | {ref_name} | {med_r:.2f} | "
-            f"{np.percentile(t_ref, 95):.2f} | {med_r / med_t:.1f}x | {parity} |")
+    busy = f"{t_ti.busiest:.2f}" if np.isfinite(getattr(t_ti, "busiest", np.nan)) else "-"
+    return (f"| {stage} | {n} | {med_t:.2f} | {np.percentile(t_ti, 95):.2f} | {cpu} | {busy} | {ref_name} | "
+            f"{med_r:.2f} | {np.percentile(t_ref, 95):.2f} | {med_r / med_t:.1f}x | {parity} |")
 
 
 def bench_size(n, maps, cfg, rng, reps, lu, ti):
@@ -83,17 +107,19 @@ def bench_size(n, maps, cfg, rng, reps, lu, ti):
     fresh = {b: VoxelMap(cfg.map, cfg.lidar, backend=b) for b in ("taichi", "numpy")}
 
     def ins(backend, k):  # insert into an emptied map (clearing is not timed)
-        wall, cpu = [], []
+        wall, cpu, busy = [], [], []
         for _ in range(k + 1):
             fresh[backend].clear()
             runtime.sync()
-            c0, t0 = time.process_time(), time.perf_counter()
+            th0, c0, t0 = thread_cpu_ns(), time.process_time(), time.perf_counter()
             fresh[backend].insert(cloud, np.zeros(3))
             runtime.sync()
             wall.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
+            busy.append(busiest_ms(th0, thread_cpu_ns(), 1))
         out = (np.array(wall[1:]) * 1e3).view(Times)
         out.cpu = np.array(cpu[1:]) * 1e3
+        out.busiest = float(np.median(busy[1:]))
         return out
     t_ti, t_np = ins("taichi", reps), ins("numpy", ref_reps)
     same = np.array_equal(fresh["taichi"].points(), fresh["numpy"].points())
@@ -172,13 +198,17 @@ def main(argv=None) -> int:
             f"load average {os.getloadavg()[0]:.1f})", "",
             f"Map: {maps[0].num_points} points in {maps[0].num_voxels} voxels (0.5 m, <= 20 per voxel). "
             "Wall ms per call, median / p95 after warm-up; 'cpu' = median process CPU ms per call "
-            "(all threads; on a loaded machine wall >> cpu / threads); ratio = reference median / "
+            "(all threads; on a loaded machine wall >> cpu / threads); 'busiest' = CPU ms per call of "
+            "the busiest thread (Linux), a lower bound of the wall time when every thread has a core "
+            "of its own (wall >> busiest: the threads waited for a core); ratio = reference median / "
             "Taichi median (wall).", "",
-            "| stage | N | Taichi ms | p95 | cpu | reference | ref ms | p95 | ratio | parity |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+            "| stage | N | Taichi ms | p95 | cpu | busiest | reference | ref ms | p95 | ratio | parity |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     lines = []
     for n in args.sizes:
         lines += bench_size(n, maps, cfg, rng, args.reps, lu, ti)
+        if n == args.sizes[-1]:
+            lines += ["", f"Load average at the end: {' / '.join(f'{x:.1f}' for x in os.getloadavg())} (1 / 5 / 15 min)."]
         print("\n".join(head + lines) if n == args.sizes[-1] else f"... {n} done", flush=True)
     if args.write:
         args.write.parent.mkdir(parents=True, exist_ok=True)

@@ -273,3 +273,91 @@ def test_restricted_update_keeps_the_axis_and_the_bias_to_the_prior():
     assert abs(held.nav.p_GI[0] - x_hat.p_GI[0]) < 1e-2 * abs(free.nav.p_GI[0] - x_hat.p_GI[0])
     assert held.P[ipx, ipx] > 0.99 * P[ipx, ipx]   # the axis keeps its prior variance
     assert held.P[ipx + 1, ipx + 1] < 0.1 * P[ipx + 1, ipx + 1]  # the observed directions do update
+
+
+def _reference_update(fs, models, max_iterations, eps):
+    """The iterated update written with the general vectorised SO(3) functions and dense
+    products (the pre-fast-path form of esikf.iterated_update), for the parity test below."""
+    from r2live_ti.geometry import jr, normalize_rotation
+
+    def bminus(a, b):
+        return np.concatenate([log_so3(b.R_GI.T @ a.R_GI), a.p_GI - b.p_GI, log_so3(b.R_IC.T @ a.R_IC),
+                               a.p_IC - b.p_IC, a.v_G - b.v_G, a.b_g - b.b_g, a.b_a - b.b_a])
+
+    def bplus(a, dx):
+        return NavState(normalize_rotation(a.R_GI @ exp_so3(dx[0:3])), a.p_GI + dx[3:6],
+                        normalize_rotation(a.R_IC @ exp_so3(dx[6:9])), a.p_IC + dx[9:12], a.v_G + dx[12:15],
+                        a.b_g + dx[15:18], a.b_a + dx[18:21], a.t_s)
+
+    x_hat, P_hat, x, M = fs.nav, np.array(fs.P), fs.nav, None
+    for _ in range(max_iterations):
+        d = bminus(x, x_hat)
+        Hi = np.eye(DIM)
+        Hi[0:3, 0:3], Hi[6:9, 6:9] = jr(d[0:3]), jr(d[6:9])
+        P, h = Hi @ P_hat @ Hi.T, Hi @ d
+        nes = [m.normal_equations(x) for m in models]
+        S = np.unique(np.concatenate([ne.cols for ne in nes]))
+        pos = np.full(DIM, -1)
+        pos[S] = np.arange(S.size)
+        A, b = np.zeros((S.size, S.size)), np.zeros(S.size)
+        for ne in nes:
+            A[np.ix_(pos[ne.cols], pos[ne.cols])] += ne.A
+            b[pos[ne.cols]] += ne.b
+        dx, M = map_step(P, h, S, A, b)
+        x = bplus(x, dx)
+        if np.abs(dx).max() < eps:
+            break
+    return x, M
+
+
+class PoseModel:
+    """Nonlinear: observes Log(R_GI) and p_GI of the state (6 columns, like the LiDAR model)."""
+
+    name = "pose"
+
+    def __init__(self, r, p, w):
+        self.r, self.p, self.w = r, p, w
+
+    def normal_equations(self, x):
+        e = np.concatenate([log_so3(x.R_GI) - self.r, x.p_GI - self.p])
+        from r2live_ti.geometry import jr_inv
+        H = np.zeros((6, 6))
+        H[0:3, 0:3], H[3:6, 3:6] = jr_inv(log_so3(x.R_GI)), np.eye(3)
+        return NormalEquations(self.w * H.T @ H, self.w * H.T @ e, np.arange(6), 6, float(self.w * e @ e), self.name)
+
+
+@pytest.mark.parametrize("two_models", [False, True])
+def test_iterated_update_equals_the_dense_general_form(two_models):
+    # the fast paths (single-rotation SO(3), block prior transform, one-model assembly) change
+    # nothing but float rounding: same iterate and posterior as the dense general form
+    rng = np.random.default_rng(31)
+    for _ in range(5):
+        nav = random_nav(rng)
+        P0 = random_spd(rng, scale=0.01)
+        models = [PoseModel(log_so3(nav.R_GI) + rng.normal(size=3) * 0.2, nav.p_GI + rng.normal(size=3), 50.0)]
+        if two_models:
+            models.append(LinearModel(rng.normal(size=(4, 9)), rng.normal(size=4), np.eye(4) * 0.1))
+        fs = FilterState(nav, P0)
+        res = iterated_update(fs, models, 5, 1e-12)
+        x_ref, M_ref = _reference_update(FilterState(nav, P0), models, 5, 1e-12)
+        assert res.iterations >= 2
+        np.testing.assert_allclose(fs.nav.boxminus(x_ref), 0.0, atol=1e-12)
+        np.testing.assert_allclose(fs.P, M_ref, rtol=0, atol=1e-12 * np.abs(M_ref).max())
+
+
+def test_prior_in_iterate_equals_the_dense_product():
+    from r2live_ti.estimator.esikf import _prior_in_iterate
+    from r2live_ti.geometry import jr
+
+    rng = np.random.default_rng(32)
+    P_hat = random_spd(rng)
+    for scale in (0.0, 1e-9, 1e-3, 0.3, 2.0):
+        d = rng.normal(size=DIM) * scale
+        Hi = np.eye(DIM)
+        Hi[0:3, 0:3], Hi[6:9, 6:9] = jr(d[0:3]), jr(d[6:9])
+        P, h = _prior_in_iterate(P_hat, d)
+        np.testing.assert_allclose(P, Hi @ P_hat @ Hi.T, rtol=0, atol=1e-13 * np.abs(P_hat).max())
+        np.testing.assert_allclose(h, Hi @ d, rtol=0, atol=1e-15 + 1e-13 * np.abs(d).max())
+    P, h = _prior_in_iterate(P_hat, np.zeros(DIM))
+    np.testing.assert_array_equal(P, P_hat)
+    np.testing.assert_array_equal(h, np.zeros(DIM))

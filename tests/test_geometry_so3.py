@@ -155,3 +155,50 @@ def test_bad_shapes_raise():
         exp_so3(np.zeros(4))
     with pytest.raises(ValueError):
         log_so3(np.eye(4))
+
+
+# ---- single-element fast paths (parity with the vectorised forms) ---------------------------
+
+_FAST_ANGLES = [0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.0499, 0.0501, 0.3, 1.0, np.pi / 2 - 1e-6,
+                np.pi / 2 + 1e-6, 2.0, 3.0, np.pi - 1e-6]
+
+
+@pytest.mark.parametrize("angle", _FAST_ANGLES)
+def test_single_fast_paths_equal_the_vectorised_forms(angle):
+    from r2live_ti.geometry.so3 import exp_so3_single, jr_inv_single, jr_single, log_so3_single
+
+    rng = np.random.default_rng(11)
+    for a in _unit(rng, 25):
+        r = angle * a
+        np.testing.assert_allclose(exp_so3_single(r), exp_so3(r), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(jr_single(r), jr(r), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(jr_inv_single(r), jr_inv(r), rtol=0, atol=1e-12)
+        R = exp_so3(r)
+        np.testing.assert_allclose(log_so3_single(R), log_so3(R), rtol=0, atol=1e-12)
+    # random, non-orthonormal-by-construction inputs: Log of products of rotations
+    R = Rotation.random(100, random_state=12).as_matrix()
+    for Ri in R:
+        np.testing.assert_allclose(log_so3_single(Ri), log_so3(Ri), rtol=0, atol=1e-12)
+
+
+def test_log_single_at_exactly_pi_is_a_valid_answer():
+    from r2live_ti.geometry.so3 import log_so3_single
+
+    for axis in (np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), np.array([1.0, 2.0, -2.0]) / 3.0):
+        R = exp_so3(np.pi * axis)
+        r = log_so3_single(R)
+        assert abs(np.linalg.norm(r) - np.pi) < 1e-9
+        np.testing.assert_allclose(exp_so3(r), R, atol=1e-12)
+
+
+def test_normalize_rotation_near_equals_svd_projection():
+    from r2live_ti.geometry.so3 import normalize_rotation_near
+
+    rng = np.random.default_rng(13)
+    for R in Rotation.random(50, random_state=14).as_matrix():
+        noisy = R + rng.normal(size=(3, 3)) * 1e-10        # the Newton-step branch
+        np.testing.assert_allclose(normalize_rotation_near(noisy), normalize_rotation(noisy), rtol=0, atol=1e-12)
+        far = R + rng.normal(size=(3, 3)) * 1e-2           # the SVD fallback
+        np.testing.assert_allclose(normalize_rotation_near(far), normalize_rotation(far), rtol=0, atol=1e-12)
+        refl = R * np.array([1.0, 1.0, -1.0])              # det -1: falls back, still a rotation
+        assert is_rotation(normalize_rotation_near(refl))

@@ -322,3 +322,17 @@ def test_visit_order_only_changes_rounding(scene):
     assert a.n_inliers == b.n_inliers and a.rejected == b.rejected
     np.testing.assert_allclose(b.A, a.A, rtol=1e-12, atol=1e-12 * np.abs(a.A).max())
     np.testing.assert_allclose(b.b, a.b, rtol=1e-10, atol=1e-12 * np.abs(a.b).max())
+
+
+def test_order_cache_sees_in_place_changes(scene):
+    """The per-scan visit order is cached by the points' bits: a caller changing its array in place
+    gets the pass over the new values (the same sums as a fresh first call), not a stale copy."""
+    vmap, R, p = scene["tmap"], scene["R"], scene["p"]
+    pts = scene["pts_I"].copy()
+    a = vmap.lidar_normal_equations(pts, R, p)
+    pts[:500] += np.float32(0.05)                                   # in place, same shape
+    b = vmap.lidar_normal_equations(pts, R, p)
+    vmap.lidar_normal_equations(scene["pts_I"][::-1].copy(), R, p)  # reset the order cache
+    c = vmap.lidar_normal_equations(pts.copy(), R, p)
+    assert b.A.tobytes() == c.A.tobytes() and b.b.tobytes() == c.b.tobytes()
+    assert a.A.tobytes() != b.A.tobytes()

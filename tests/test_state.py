@@ -130,3 +130,32 @@ def test_initial_covariance_layout():
     assert d[LAYOUT["b_a"]].tolist() == [5.0] * 3
     assert d[LAYOUT["r_IC"]].tolist() == [6.0] * 3
     assert d[LAYOUT["p_IC"]].tolist() == [7.0] * 3
+
+
+def test_boxplus_boxminus_equal_the_general_so3_forms():
+    # the single-rotation fast paths inside boxplus/boxminus vs exp_so3 / log_so3 / SVD projection
+    from r2live_ti.geometry import normalize_rotation
+
+    rng = np.random.default_rng(21)
+    for scale in (0.0, 1e-8, 1e-3, 0.1, 1.0, 3.0):
+        for _ in range(10):
+            x, d = random_nav(rng), rng.normal(size=DIM) * scale
+            y = x.boxplus(d)
+            np.testing.assert_allclose(y.R_GI, normalize_rotation(x.R_GI @ exp_so3(d[0:3])), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(y.R_IC, normalize_rotation(x.R_IC @ exp_so3(d[6:9])), rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(y.v_G, x.v_G + d[12:15])
+            assert not y.R_GI.flags.writeable and not y.b_a.flags.writeable
+            z = random_nav(rng)
+            ref = np.concatenate([log_so3(z.R_GI.T @ x.R_GI), x.p_GI - z.p_GI, log_so3(z.R_IC.T @ x.R_IC),
+                                  x.p_IC - z.p_IC, x.v_G - z.v_G, x.b_g - z.b_g, x.b_a - z.b_a])
+            np.testing.assert_allclose(x.boxminus(z), ref, rtol=0, atol=1e-12)
+
+
+def test_propagate_cov_equals_the_dense_formula():
+    rng = np.random.default_rng(22)
+    P0, F, Q = random_spd(rng), rng.normal(size=(DIM, DIM)), random_spd(rng)
+    fs = FilterState(NavState.identity(), P0)          # stores 0.5 (P0 + P0^T)
+    fs.propagate_cov(F, Q)
+    ref = F @ (0.5 * (P0 + P0.T)) @ F.T + Q
+    np.testing.assert_array_equal(fs.P, 0.5 * (ref + ref.T))   # the same operations: bit for bit
+    np.testing.assert_array_equal(fs.P, fs.P.T)

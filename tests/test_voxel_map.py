@@ -245,3 +245,43 @@ def test_neighbour_orders_are_consistent():
     keys = np.array([[-1, 5, 2], [-1, -5, 9], [3, 0, 0], [-2, 100, 100]], np.int32)
     order = np.argsort(pack_keys(keys))
     assert [tuple(k) for k in keys[order]] == sorted(tuple(k) for k in keys.tolist())
+
+
+def _awkward_clouds(rng):
+    """Random clouds with duplicates, non-finite points, out-of-key-range points and far spreads."""
+    for trial in range(120):
+        n = int(rng.integers(0, 2000))
+        pts = rng.normal(0, rng.uniform(0.1, 50), (n, 3)).astype(np.float32)
+        if n and trial % 3 == 0:
+            pts[rng.integers(0, n, 5)] = np.nan
+        if n and trial % 5 == 0:
+            pts[rng.integers(0, n, 3)] = 1e9                  # beyond the 2^20-voxel key range
+        if n and trial % 11 == 0:
+            pts[rng.integers(0, n, 3), 1] = np.inf
+        if n and trial % 7 == 0:
+            pts = np.round(pts)                               # many points per voxel, exact ties
+        if n and trial % 17 == 0:                             # keys too far apart for the composite
+            pts[rng.integers(0, n, 3)] = rng.choice([-1.0, 1.0], (3, 3)) * 500000.2
+        yield pts
+    yield np.full((7, 3), np.nan, np.float32)
+
+
+def test_fast_grouping_equals_common_grouping():
+    """voxel_map's insert-path grouping (voxel_keys_fast, stable_key_order, group_by_voxel_fast)
+    gives exactly map.common's keys, stable order and InsertBatch."""
+    from r2live_ti.map.common import group_by_voxel, voxel_keys
+    from r2live_ti.map.voxel_map import group_by_voxel_fast, stable_key_order, voxel_keys_fast
+
+    rng = np.random.default_rng(11)
+    for pts in _awkward_clouds(rng):
+        k_ref, ok_ref = voxel_keys(pts, 0.5)
+        k, ok = voxel_keys_fast(pts, 0.5)
+        np.testing.assert_array_equal(k, k_ref)
+        np.testing.assert_array_equal(ok, ok_ref)
+        np.testing.assert_array_equal(stable_key_order(k), np.argsort(pack_keys(k), kind="stable"))
+        a, b = group_by_voxel(pts, 0.5), group_by_voxel_fast(pts, 0.5)
+        assert a.n_invalid == b.n_invalid
+        for name in ("points", "keys", "packed", "offsets"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype and x.shape == y.shape, name
+            np.testing.assert_array_equal(x, y, err_msg=name)

@@ -33,10 +33,16 @@ from typing import Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from ..errors import EstimatorError
-from ..geometry.so3 import jr, jr_inv
+from ..geometry.so3 import jr_inv_single, jr_single
 from .state import DIM, LAYOUT, FilterState, NavState
 
 log = logging.getLogger(__name__)
+
+_RG, _PG, _RC = LAYOUT["r_GI"], LAYOUT["p_GI"], LAYOUT["r_IC"]
+
+
+def _strictly_increasing(cols: np.ndarray) -> bool:
+    return cols.size <= 1 or bool(np.all(cols[1:] > cols[:-1]))
 
 
 @dataclass(frozen=True)
@@ -98,20 +104,34 @@ def prior_jacobian(x_check: NavState, x_hat: NavState) -> np.ndarray:
     """Appendix B: d((x_check (+) dx) (-) x_hat)/d dx at dx = 0 (21x21)."""
     d = x_check.boxminus(x_hat)
     Hs = np.eye(DIM)
-    Hs[LAYOUT["r_GI"], LAYOUT["r_GI"]] = jr_inv(d[LAYOUT["r_GI"]])
-    Hs[LAYOUT["r_IC"], LAYOUT["r_IC"]] = jr_inv(d[LAYOUT["r_IC"]])
+    Hs[_RG, _RG] = jr_inv_single(d[_RG])
+    Hs[_RC, _RC] = jr_inv_single(d[_RC])
     return Hs
 
 
-def _prior_jacobian_inverse(d: np.ndarray) -> np.ndarray:
-    Hi = np.eye(DIM)
-    Hi[LAYOUT["r_GI"], LAYOUT["r_GI"]] = jr(d[LAYOUT["r_GI"]])
-    Hi[LAYOUT["r_IC"], LAYOUT["r_IC"]] = jr(d[LAYOUT["r_IC"]])
-    return Hi
+def _prior_in_iterate(P_hat: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, h) = (H^-1 P_hat H^-T, H^-1 d) of step 1 with H^-1 = blockdiag(J_r(d_rGI), I, J_r(d_rIC),
+    I, I_9): only the two rotation row/column blocks change, so they are transformed alone
+    (equal to the dense products to float rounding; exactly P_hat, 0 at d = 0, the first iteration)."""
+    if not d.any():
+        return P_hat, d.copy()
+    J1, J2 = jr_single(d[_RG]), jr_single(d[_RC])
+    P = P_hat.copy()
+    P[_RG, :] = J1 @ P[_RG, :]
+    P[_RC, :] = J2 @ P[_RC, :]
+    P[:, _RG] = P[:, _RG] @ J1.T
+    P[:, _RC] = P[:, _RC] @ J2.T
+    h = d.copy()
+    h[_RG] = J1 @ d[_RG]
+    h[_RC] = J2 @ d[_RC]
+    return P, h
 
 
 def _assemble(nes: Sequence[NormalEquations]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:
     """Sum the models' blocks over the union S of their columns: (S, A_S, b_S, n, sq_sum)."""
+    if len(nes) == 1 and _strictly_increasing(nes[0].cols):   # one model: its blocks as they are
+        ne = nes[0]
+        return ne.cols, ne.A.copy(), ne.b.copy(), ne.n, float(ne.sq_sum)
     S = np.unique(np.concatenate([ne.cols for ne in nes]))
     pos = np.full(DIM, -1)
     pos[S] = np.arange(S.size)
@@ -155,7 +175,7 @@ class Observability:
 
 def _position_slots(ne: NormalEquations) -> np.ndarray:
     """Positions within ne.cols of the dp_GI entries (empty when the model does not see them)."""
-    pos = np.flatnonzero(np.isin(ne.cols, np.arange(LAYOUT["p_GI"].start, LAYOUT["p_GI"].stop)))
+    pos = np.flatnonzero((ne.cols >= _PG.start) & (ne.cols < _PG.stop))   # = np.isin (cols unique)
     return pos if pos.size == 3 else np.zeros(0, np.intp)
 
 
@@ -231,9 +251,7 @@ def iterated_update(fs: FilterState, models: Sequence[MeasurementModel], max_ite
     for it in range(max_iterations):
         # 1. prior in the tangent space of the iterate (eqs. 10-11)
         d = x.boxminus(x_hat)
-        Hi = _prior_jacobian_inverse(d)
-        P = Hi @ P_hat @ Hi.T
-        h = Hi @ d
+        P, h = _prior_in_iterate(P_hat, d)        # eqs. (10)-(11): H^-1 P_hat H^-T, H^-1 d
         # 2. measurements at the iterate
         nes = [ne for ne in (m.normal_equations(x) for m in models) if ne is not None and ne.n > 0]
         if not nes:

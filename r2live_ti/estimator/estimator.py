@@ -486,7 +486,7 @@ class Estimator:
         # 3. iterated update (the first scan after initialisation only builds the map)
         result = None
         if self._map_built:
-            result = self._update(pts_I[upd], health)
+            result = self._update(pts_I.take(upd, axis=0), health)
         t3 = time.perf_counter()
         tm["update"] = (t3 - t2) * 1e3
         # 4. map: insert at the updated pose, evict far voxels
@@ -505,14 +505,16 @@ class Estimator:
         lc = self.cfg.lidar
         p_L = scan.points_xyz[::lc.point_stride]
         dt = scan.time_offset_s[::lc.point_stride]
-        ok = np.isfinite(p_L).all(axis=1) & np.isfinite(dt)
-        all_ok = bool(ok.all())
+        # (whole-array isfinite first: NumPy's (N, 3) row reduction costs ~0.5 ms per scan)
+        all_ok = bool(np.isfinite(p_L).all() and np.isfinite(dt).all())
         if not all_ok:
+            fin = np.isfinite(p_L)
+            ok = fin[:, 0] & fin[:, 1] & fin[:, 2] & np.isfinite(dt)
             p_L, dt = p_L[ok], dt[ok]
         fine = lc.map_insert_voxel_m if 0.0 < lc.map_insert_voxel_m < lc.downsample_voxel_m else lc.downsample_voxel_m
         coarse = lc.downsample_voxel_m if fine != lc.downsample_voxel_m else 0.0
         keep, upd = self._downsample(p_L, fine, coarse)
-        p_L, dt = p_L[keep], dt[keep]
+        p_L, dt = p_L.take(keep, axis=0), dt.take(keep)   # take: ~10x faster than p_L[keep] on (N, 3)
         inten = scan.intensity[::lc.point_stride]
         self._map_intensity = (inten if all_ok else inten[ok])[keep]  # goes with the map points
         p_I = transform_points(self.R_IL, self.p_IL, p_L)
@@ -522,7 +524,7 @@ class Estimator:
         """The measurement models of this frame (camera models will join here)."""
         lc, f = self.cfg.lidar, self.cfg.filter
         sel = cap_indices(pts_I.shape[0], lc.max_points_per_update)
-        pts = pts_I[sel]
+        pts = pts_I if len(sel) == pts_I.shape[0] else pts_I.take(sel, axis=0)  # (sel = all, in order)
         lid = LidarPlaneModel(self.map, pts.astype(np.float32), f.min_lidar_inliers, origin_I=self.p_IL,
                               noise_scale=f.lidar_noise_scale, gate_m=self._gate(pts))
         if f.degenerate_min_eig_ratio <= 0.0 or pts.shape[0] == 0:
@@ -546,7 +548,8 @@ class Estimator:
             return None
         s_p2 = float(np.linalg.eigvalsh(self.fs.block("p_GI"))[-1])
         s_r2 = float(np.linalg.eigvalsh(self.fs.block("r_GI"))[-1])
-        rng = float(np.median(np.linalg.norm(pts_I, axis=1)))
+        x, y, z = pts_I[:, 0], pts_I[:, 1], pts_I[:, 2]   # = norm(axis=1) bit for bit, ~5x faster
+        rng = float(np.median(np.sqrt(x * x + y * y + z * z)))
         g = f.lidar_gate_sigmas * np.sqrt(lc.range_noise_m ** 2 + s_p2 + rng * rng * s_r2)
         return float(np.clip(g, f.lidar_gate_min_m, lc.max_residual_m))
 

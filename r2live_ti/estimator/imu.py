@@ -82,6 +82,21 @@ def _so3_series(t2: float) -> tuple[float, float, float]:
 _EYE21 = np.eye(DIM)
 
 
+def _block_flat_index(shape: tuple[int, int], blocks) -> np.ndarray:
+    """Flat indices into an array of `shape` of its 3x3 blocks (row slice, column slice), in the
+    element order of the blocks stacked as a (3 * len(blocks), 3) array: one `put` fills them all."""
+    idx = np.arange(shape[0] * shape[1]).reshape(shape)
+    return np.concatenate([idx[r, c] for r, c in blocks]).ravel()
+
+
+# the non-constant blocks of F_dx and F_w (eq. 7, Appendix A), in the order `step` stacks them
+_F_IDX = _block_flat_index((DIM, DIM), ((_R, _R), (_R, _BG), (_V, _R), (_V, _BG), (_V, _BA), (_P, _V),
+                                        (_P, _R), (_P, _BG), (_P, _BA)))
+_FW_IDX = _block_flat_index((DIM, NOISE_DIM), ((_R, slice(0, 3)), (_V, slice(0, 3)), (_V, slice(3, 6)),
+                                               (_P, slice(0, 3)), (_P, slice(3, 6)), (_BG, slice(6, 9)),
+                                               (_BA, slice(9, 12))))
+
+
 def _exp_jr_half_full(r) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(Exp(r/2), J_r(r/2), Exp(r), J_r(r)) for one rotation vector; equal to `_exp_jr3` of r/2 and
     r (tested). Each is a I + b K + c K^2 with K = [r]x and K^2 = r r^T - |r|^2 I, so all four come
@@ -233,19 +248,14 @@ class ImuPropagator:
         v_r = -dt_s * (RESa @ E.T)           # -R [E a]x dt
         v_g = (h * dt_s) * (RESa @ Jh)       # C dt
         v_a = -dt_s * RE
-        Jr_dt = Jw * dt_s
-        F = _EYE21.copy()                    # eq. (7), Appendix A (see error_jacobians)
-        F[_R, _R] = Ew.T
-        F[_R, _BG] = -Jr_dt
-        F[_V, _R], F[_V, _BG], F[_V, _BA] = v_r, v_g, v_a
-        F[_P, _V] = dt_s * _I3
-        F[_P, _R], F[_P, _BG], F[_P, _BA] = h * v_r, h * v_g, h * v_a
+        mJr_dt, dI = -(Jw * dt_s), dt_s * _I3
+        hv_g, hv_a = h * v_g, h * v_a
+        # eq. (7), Appendix A (the blocks of error_jacobians; one `put` each for F and F_w instead
+        # of 16 slice assignments, the same numbers bit for bit: ~5 % of the step)
+        F = _EYE21.copy()
+        F.put(_F_IDX, np.concatenate((Ew.T, mJr_dt, v_r, v_g, v_a, dI, h * v_r, hv_g, hv_a)))
         Fw = np.zeros((DIM, NOISE_DIM))
-        Fw[_R, 0:3] = -Jr_dt
-        Fw[_V, 0:3], Fw[_V, 3:6] = v_g, v_a
-        Fw[_P, 0:3], Fw[_P, 3:6] = h * v_g, h * v_a
-        Fw[_BG, 6:9] = dt_s * _I3
-        Fw[_BA, 9:12] = dt_s * _I3
+        Fw.put(_FW_IDX, np.concatenate((mJr_dt, v_g, v_a, hv_g, hv_a, dI, dI)))
         q = self._q_density2 / max(dt_s, 1e-9)  # noise_covariance's diagonal
         rec = ImuStep(nav.t_s, dt_s, R, nav.p_GI, nav.v_G, w, a_G)
         fs.set_nav(NavState._fresh(R @ Ew, nav.p_GI + nav.v_G * dt_s + (0.5 * dt_s * dt_s) * a_G, nav.R_IC,

@@ -24,7 +24,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from ..errors import EstimatorError
-from ..geometry.so3 import exp_so3, log_so3, normalize_rotation
+from ..geometry.so3 import exp_so3_single, log_so3_single, normalize_rotation_near
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +40,7 @@ LAYOUT: dict[str, slice] = {
     "b_a": slice(18, 21),
 }
 SO3_BLOCKS = ("r_GI", "r_IC")
+_RG, _PG, _RC, _PC, _VG, _BG, _BA = LAYOUT.values()  # the slices above, for the hot paths
 POSE_NAMES = ("r_GI", "p_GI")  # the 6x6 pose covariance used for NEES: [dr_GI, dp_GI]
 
 
@@ -113,28 +114,28 @@ class NavState:
     def boxplus(self, dx: np.ndarray) -> "NavState":
         """x (+) dx (Section IV-A): rotations R Exp(dr), vectors a + da. dx is (21,)."""
         dx = np.asarray(dx, dtype=np.float64).reshape(DIM)
-        L = LAYOUT
-        return NavState(
-            R_GI=normalize_rotation(self.R_GI @ exp_so3(dx[L["r_GI"]])),
-            p_GI=self.p_GI + dx[L["p_GI"]],
-            R_IC=normalize_rotation(self.R_IC @ exp_so3(dx[L["r_IC"]])),
-            p_IC=self.p_IC + dx[L["p_IC"]],
-            v_G=self.v_G + dx[L["v_G"]],
-            b_g=self.b_g + dx[L["b_g"]],
-            b_a=self.b_a + dx[L["b_a"]],
-            t_s=self.t_s)
+        # single-rotation fast paths (= exp_so3 / normalize_rotation to float rounding); every
+        # array below is freshly computed, so the constructor need not copy it
+        return NavState._fresh(
+            normalize_rotation_near(self.R_GI @ exp_so3_single(dx[_RG])),
+            self.p_GI + dx[_PG],
+            normalize_rotation_near(self.R_IC @ exp_so3_single(dx[_RC])),
+            self.p_IC + dx[_PC],
+            self.v_G + dx[_VG],
+            self.b_g + dx[_BG],
+            self.b_a + dx[_BA],
+            self.t_s)
 
     def boxminus(self, other: "NavState") -> np.ndarray:
         """self (-) other (Section IV-A): [Log(R_o^T R_s), a_s - a_o, ...], a (21,) vector."""
         out = np.empty(DIM)
-        L = LAYOUT
-        out[L["r_GI"]] = log_so3(other.R_GI.T @ self.R_GI)
-        out[L["p_GI"]] = self.p_GI - other.p_GI
-        out[L["r_IC"]] = log_so3(other.R_IC.T @ self.R_IC)
-        out[L["p_IC"]] = self.p_IC - other.p_IC
-        out[L["v_G"]] = self.v_G - other.v_G
-        out[L["b_g"]] = self.b_g - other.b_g
-        out[L["b_a"]] = self.b_a - other.b_a
+        out[_RG] = log_so3_single(other.R_GI.T @ self.R_GI)
+        out[_PG] = self.p_GI - other.p_GI
+        out[_RC] = log_so3_single(other.R_IC.T @ self.R_IC)
+        out[_PC] = self.p_IC - other.p_IC
+        out[_VG] = self.v_G - other.v_G
+        out[_BG] = self.b_g - other.b_g
+        out[_BA] = self.b_a - other.b_a
         return out
 
     def at_time(self, t_s: float) -> "NavState":
@@ -205,8 +206,11 @@ class FilterState:
     # ---- write access (the only writers of P) -----------------------------------------------
     def propagate_cov(self, F: np.ndarray, Q: np.ndarray) -> None:
         """eq. (7): P <- F P F^T + Q, with Q = F_w Q_w F_w^T already in error-state coordinates."""
-        P = F @ self._P @ F.T + Q
-        self._P = 0.5 * (P + P.T)
+        P = F @ self._P @ F.T
+        P += Q
+        S = P.T + P          # = 0.5 (P + P^T) bit for bit, with two temporaries fewer
+        S *= 0.5
+        self._P = S
 
     def set_nav(self, nav: NavState) -> None:
         """Replace the mean without touching P (IMU mean propagation, eq. 5)."""

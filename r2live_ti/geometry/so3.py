@@ -6,11 +6,16 @@ Conventions (DESIGN.md section 3):
 - `exp_so3(r)` is the rotation by angle |r| (rad) about the unit axis r/|r| (Rodrigues formula).
 - `jr(r)` is the right Jacobian: Exp(r + d) ~= Exp(r) Exp(jr(r) d) for small d; `jl(r) = jr(-r)`
   with Exp(r + d) ~= Exp(jl(r) d) Exp(r). `jr_inv` is R2LIVE eq. (23).
+- `exp_so3_single`, `log_so3_single`, `jr_single`, `jr_inv_single` and `normalize_rotation_near`
+  are the same maths for ONE vector / matrix in Python floats (the filter's hot loops: 10-50x
+  cheaper than the vectorised forms at that size); they agree with them to float rounding (tested).
 - Quaternions appear only at I/O and are always named with their order: `xyzw` (ROS, SciPy) or
   `wxyz` (Eigen constructor, EuRoC CSV). They are Hamilton quaternions; q and -q are the same
   rotation and `rot_to_quat_*` returns the canonical sign w >= 0.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -18,7 +23,8 @@ __all__ = [
     "skew", "vee", "exp_so3", "log_so3", "jr", "jr_inv", "jl", "jl_inv", "normalize_rotation",
     "is_rotation", "quat_xyzw_to_rot", "rot_to_quat_xyzw", "quat_wxyz_to_rot", "rot_to_quat_wxyz",
     "quat_xyzw_to_wxyz", "quat_wxyz_to_xyzw", "quat_multiply_xyzw", "quat_conjugate_xyzw",
-    "rotation_angle",
+    "rotation_angle", "exp_so3_single", "log_so3_single", "jr_single", "jr_inv_single",
+    "normalize_rotation_near",
 ]
 
 _EYE3 = np.eye(3)
@@ -180,6 +186,113 @@ def is_rotation(R, tol: float = 1e-6) -> bool:
         return False
     err = np.abs(np.swapaxes(R, -1, -2) @ R - _EYE3).max()
     return bool(err < tol and np.all(np.abs(np.linalg.det(R) - 1.0) < tol))
+
+
+# ---- single-element fast paths (hot loops of the filter) ------------------------------------
+# The same formulas as the vectorised functions above, in Python floats for ONE rotation vector
+# or matrix: no broadcasting, no temporaries. They agree with the general forms to float rounding
+# (tests/test_geometry_so3.py checks <= 1e-12 over small, medium, near-pi and random inputs).
+
+def _single_AB(t2: float) -> tuple[float, float]:
+    """(sin t / t, (1 - cos t) / t^2) for t^2 = |r|^2, free of cancellation (as `_coeffs_AB`)."""
+    if t2 == 0.0:
+        return 1.0, 0.5
+    t = math.sqrt(t2)
+    h = math.sin(0.5 * t) / (0.5 * t)
+    return math.sin(t) / t, 0.5 * h * h
+
+
+def _single_C(t2: float) -> float:
+    """(t - sin t)/t^3 as `_coeff_C` (same series below `_SERIES_ANGLE`)."""
+    t = math.sqrt(t2)
+    if t < _SERIES_ANGLE:
+        return 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0 - t2 * t2 * t2 / 362880.0
+    return (t - math.sin(t)) / (t2 * t)
+
+
+def _single_D(t2: float) -> float:
+    """1/t^2 - (1 + cos t)/(2 t sin t) as `_coeff_D` (same series below `_SERIES_ANGLE`)."""
+    t = math.sqrt(t2)
+    if t < _SERIES_ANGLE:
+        return 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2 * t2 * t2 / 1209600.0
+    return 1.0 / t2 - 1.0 / (2.0 * t * math.tan(0.5 * t))
+
+
+def _single_poly(r, a: float, b: float) -> np.ndarray:
+    """I + a [r]x + b [r]x^2 for one 3-vector, with [r]x^2 = r r^T - |r|^2 I."""
+    x, y, z = float(r[0]), float(r[1]), float(r[2])
+    t2 = x * x + y * y + z * z
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    return np.array([[1.0 + b * (x * x - t2), bxy - a * z, bxz + a * y],
+                     [bxy + a * z, 1.0 + b * (y * y - t2), byz - a * x],
+                     [bxz - a * y, byz + a * x, 1.0 + b * (z * z - t2)]])
+
+
+def _t2(r) -> float:
+    x, y, z = float(r[0]), float(r[1]), float(r[2])
+    return x * x + y * y + z * z
+
+
+def exp_so3_single(r) -> np.ndarray:
+    """`exp_so3` for one rotation vector (3,) (rad) -> (3, 3)."""
+    A, B = _single_AB(_t2(r))
+    return _single_poly(r, A, B)
+
+
+def jr_single(r) -> np.ndarray:
+    """`jr` for one rotation vector (3,) -> (3, 3): I - B [r]x + C [r]x^2."""
+    t2 = _t2(r)
+    return _single_poly(r, -_single_AB(t2)[1], _single_C(t2))
+
+
+def jr_inv_single(r) -> np.ndarray:
+    """`jr_inv` (R2LIVE eq. 23) for one rotation vector (3,) -> (3, 3)."""
+    return _single_poly(r, 0.5, _single_D(_t2(r)))
+
+
+def log_so3_single(R) -> np.ndarray:
+    """`log_so3` for one rotation matrix (3, 3) -> (3,), the same two routes (antisymmetric part
+    up to pi/2, symmetric part above)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R, dtype=np.float64).tolist()
+    wx, wy, wz = 0.5 * (r21 - r12), 0.5 * (r02 - r20), 0.5 * (r10 - r01)
+    s = math.sqrt(wx * wx + wy * wy + wz * wz)
+    c = 0.5 * (r00 + r11 + r22 - 1.0)
+    t = math.atan2(s, c)
+    if not c < 0.0:                                   # 1. antisymmetric route
+        f = 1.0 if s == 0.0 else t / s
+        return np.array([f * wx, f * wy, f * wz])
+    den = 1.0 - c                                     # 2. symmetric route: a a^T = (sym(R) - c I) / (1 - c)
+    M = ((r00 - c, 0.5 * (r01 + r10), 0.5 * (r02 + r20)),
+         (0.5 * (r10 + r01), r11 - c, 0.5 * (r12 + r21)),
+         (0.5 * (r20 + r02), 0.5 * (r21 + r12), r22 - c))
+    k = 0
+    if M[1][1] > M[0][0]:
+        k = 1
+    if M[2][2] > M[k][k]:
+        k = 2
+    ax, ay, az = M[k][0] / den, M[k][1] / den, M[k][2] / den
+    n = math.sqrt(ax * ax + ay * ay + az * az)
+    if n > 0.0:
+        ax, ay, az = ax / n, ay / n, az / n
+    st = -t if ax * wx + ay * wy + az * wz < 0.0 else t
+    return np.array([st * ax, st * ay, st * az])
+
+
+def normalize_rotation_near(R, tol: float = 1e-8) -> np.ndarray:
+    """`normalize_rotation` for one (3, 3) matrix that is already orthonormal to within `tol`
+    (max |R^T R - I|): one Newton step of the polar decomposition, R (I - E / 2) with E = R^T R - I,
+    whose distance to the SVD projection is O(|E|^2) (< 1e-16 at tol = 1e-8). Falls back to the
+    SVD projection otherwise (far from orthonormal, or det < 0)."""
+    R = np.asarray(R, dtype=np.float64)
+    E = R.T @ R
+    E[0, 0] -= 1.0
+    E[1, 1] -= 1.0
+    E[2, 2] -= 1.0
+    if float(np.abs(E).max()) < tol:
+        (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+        if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0:   # det > 0
+            return R - 0.5 * (R @ E)
+    return normalize_rotation(R)
 
 
 # ---- quaternions (I/O only) -----------------------------------------------------------------

@@ -32,15 +32,16 @@ Policies (identical in both backends, see map/common.py and kernels/voxel_hash.p
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
 
 from ..config import LidarConfig, MapConfig
 from ..errors import ConfigError, RuntimeBackendError
-from .common import (LOAD_EVICT, REJECT_REASONS, SIGMA2_FLOOR_FRAC, LidarNormalEquations,
-                     UpdateParams, as_points, as_pose, empty_normal_equations, group_by_voxel,
-                     hard_limit, pack_keys, plan_room, unpack_keys, voxel_keys)
+from .common import (KEY_LIMIT, LOAD_EVICT, REJECT_REASONS, SIGMA2_FLOOR_FRAC, InsertBatch,
+                     LidarNormalEquations, UpdateParams, as_points, as_pose, empty_normal_equations,
+                     group_by_voxel, hard_limit, pack_keys, plan_room, unpack_keys)
 from .reference import NumpyVoxelMap
 
 log = logging.getLogger(__name__)
@@ -125,9 +126,12 @@ def _require_taichi():
 
 
 REBUILD_TABLE_FRAC = 0.5  # rebuild the hash table when live + tombstones + batch > this * slots
-CPU_CHUNKS = 1024         # reduction chunks of the fused pass on the CPU: Taichi 1.7's CPU range-for
-                          # runs a loop of a few hundred iterations on one thread (20k points, 2 threads:
-                          # 254 chunks 7.7 ms, 1000 chunks 3.9 ms; 1 thread 7.1-7.3 ms for any count)
+CPU_CHUNKS = 1024         # reduction chunks of the fused pass on the CPU (one task each, block_dim=1,
+                          # handed out dynamically by Taichi's thread pool). Per-thread CPU time
+                          # (/proc schedstat, 2 threads, 20k points) shows both workers doing about half
+                          # the work (4-4.5 ms each) for 64, 254, 500, 1000 or 2000 chunks alike; the
+                          # one-thread-like wall times (wall = CPU sum) came from the two workers taking
+                          # turns on one core while other processes held the other
 GPU_POINTS_PER_CHUNK = 4  # ... and points per chunk (thread) on GPUs
 
 
@@ -230,7 +234,7 @@ class TaichiVoxelMap:
     def insert(self, points_G: np.ndarray, sensor_p_G: np.ndarray) -> int:
         """Insert points (world frame, m) with downsampling; returns the number stored."""
         vh = self._vh
-        batch = group_by_voxel(points_G, self.params.voxel_size_m)
+        batch = group_by_voxel_fast(points_G, self.params.voxel_size_m)
         self.stats["dropped_invalid"] += batch.n_invalid
         n_batch = len(batch.packed)
         if n_batch == 0:
@@ -353,28 +357,95 @@ class TaichiVoxelMap:
         (memory locality: neighbouring queries share voxels, and the pass resolves a voxel's
         7-neighbourhood once per run of points in it) and the permutation. The ESIKF passes the
         same scan on every iteration at poses a few cm apart, so the order is cached while the
-        points are unchanged (checked by value, ~30 us for 20k points, against a private copy).
+        points are unchanged (checked bit for bit against a private copy, ~10 us for 20k points).
         The order only affects speed: the per-point results do not depend on it, and the sums
         are over fixed chunks of the sorted points (repeatable for the same input)."""
         last = self._order_cache
         if (last is not None and last[0].shape == pts.shape
-                and np.array_equal(last[0], pts, equal_nan=True)):
-            return last[1], last[2]
+                and np.array_equal(last[0].view(np.int32), pts.view(np.int32))):  # bitwise: 10x faster
+            return last[1], last[2]                                                # than equal_nan
         with np.errstate(invalid="ignore", over="ignore"):
-            keys, _ = voxel_keys(pts.astype(np.float64) @ R.T + t, self.params.voxel_size_m)
-        perm = np.argsort(pack_keys(keys), kind="stable")
-        self._order_cache = (pts.copy(), np.ascontiguousarray(pts[perm]), perm)
+            keys, _ = voxel_keys_fast(pts.astype(np.float64) @ R.T + t, self.params.voxel_size_m)
+        perm = stable_key_order(keys)
+        self._order_cache = (pts.copy(), pts.take(perm, axis=0), perm)
         return self._order_cache[1], perm
+
+
+_IU6 = np.triu_indices(6)
+_IL6 = (_IU6[1], _IU6[0])
 
 
 def unpack_result(res: np.ndarray, n_queried: int) -> LidarNormalEquations:
     """LidarNormalEquations from the kernel's result layout (kernels/lidar_update.py R_*)."""
     from ..kernels import lidar_update as lu  # noqa: PLC0415
 
-    A = np.zeros((6, 6))
-    iu = np.triu_indices(6)
-    A[iu] = res[lu.R_A:lu.R_A + 21]
-    A = A + np.triu(A, 1).T
+    A = np.empty((6, 6))
+    A[_IU6] = A[_IL6] = res[lu.R_A:lu.R_A + 21]
     rej = {r: int(res[lu.R_REJ + i]) for i, r in enumerate(REJECT_REASONS)}
     return LidarNormalEquations(A=A, b=res[lu.R_B:lu.R_B + 6].copy(), n_inliers=int(res[lu.R_COUNT]),
                                 sq_sum=float(res[lu.R_SQ]), n_queried=n_queried, rejected=rej)
+
+
+def voxel_keys_fast(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """map.common.voxel_keys (same keys and mask, tested) without its (N, 3) axis reductions, which
+    NumPy runs ~30x slower than column-wise operations: |k| < KEY_LIMIT is False for nan and inf."""
+    with np.errstate(invalid="ignore"):
+        k = np.floor(np.asarray(points).astype(np.float64) / float(voxel_size_m))
+    inside = np.abs(k) < KEY_LIMIT
+    ok = inside[:, 0] & inside[:, 1] & inside[:, 2]
+    if not ok.all():
+        k[~ok] = 0
+    return k.astype(np.int32), ok
+
+
+def _key_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(stable order, sorted linear keys) of int32 keys (N >= 1, 3) in ascending packed-key order:
+    the keys re-packed relative to their minimum in mixed radix (the same lexicographic order),
+    the index in the low bits, so the composite values are unique and a plain sort gives the
+    stable order. None when the composite does not fit in 62 bits."""
+    n = keys.shape[0]
+    cols = [keys[:, a].astype(np.int64) for a in range(3)]
+    lo = [int(c.min()) for c in cols]
+    ext = [int(c.max()) - m + 1 for c, m in zip(cols, lo)]
+    ibits = max(1, int(n - 1).bit_length())
+    if ext[0] * ext[1] * ext[2] >= (1 << (62 - ibits)):
+        return None
+    comp = ((cols[0] - lo[0]) * ext[1] + (cols[1] - lo[1])) * ext[2] + (cols[2] - lo[2])
+    comp <<= ibits
+    comp |= np.arange(n, dtype=np.int64)
+    comp.sort()
+    return comp & ((1 << ibits) - 1), comp >> ibits
+
+
+def stable_key_order(keys: np.ndarray) -> np.ndarray:
+    """np.argsort(pack_keys(keys), kind="stable") for int32 keys (N, 3), several times faster
+    (see `_key_order`); falls back to the stable argsort for keys spread too far apart."""
+    if keys.shape[0] < 2:
+        return np.arange(keys.shape[0])
+    out = _key_order(keys)
+    return np.argsort(pack_keys(keys), kind="stable") if out is None else out[0]
+
+
+def group_by_voxel_fast(points_G: np.ndarray, voxel_size_m: float) -> InsertBatch:
+    """map.common.group_by_voxel (the same InsertBatch, tested), ~4x faster: the insert path of
+    every frame. Keys by `voxel_keys_fast`, the stable sort by `_key_order`."""
+    pts = as_points(points_G, "points_G")
+    keys, ok = voxel_keys_fast(pts, voxel_size_m)
+    n_invalid = 0
+    if not ok.all():
+        n_invalid = int(len(ok) - np.count_nonzero(ok))
+        pts, keys = pts[ok], keys[ok]
+    out = _key_order(keys) if len(pts) else None
+    if out is None:
+        batch = group_by_voxel(pts, voxel_size_m)
+        return dataclasses.replace(batch, n_invalid=n_invalid)
+    order, lin = out
+    new = np.empty(len(lin), bool)
+    new[0] = True
+    np.not_equal(lin[1:], lin[:-1], out=new[1:])
+    starts = np.flatnonzero(new)
+    ukeys = keys.take(order[starts], axis=0)      # take: ~10x faster than fancy indexing of (N, 3)
+    offsets = np.empty(len(starts) + 1, np.int32)
+    offsets[:-1], offsets[-1] = starts, len(lin)
+    return InsertBatch(points=pts.take(order, axis=0), keys=ukeys, packed=pack_keys(ukeys),
+                       offsets=offsets, n_invalid=n_invalid)
