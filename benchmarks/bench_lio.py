@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -59,6 +60,7 @@ def main() -> None:
     from r2live_ti.geometry import rot_to_quat_xyzw
     from r2live_ti.io.sources import open_source
     from r2live_ti.map import VoxelMap
+    from r2live_ti.pipeline import resolve_map_config
     from r2live_ti.types import PoseStamped
 
     if args.clock == "cpu":  # the estimator's stage timer only (its module-level `time` name)
@@ -76,6 +78,8 @@ def main() -> None:
         print(f"simulated {args.scenario} in {time.perf_counter() - t0:.1f} s -> {path}")
     cfg = replace(Config(), **_overrides(args.set)) if args.set else Config()
     src = open_source(path, io_config=cfg.io, roles=("imu", "lidar", "ground_truth"))
+    cfg, res = resolve_map_config(path, cfg, src.calibration())  # map.resolution auto, as pipeline.run
+    print(f"odometry map: voxel {res.voxel_size_m:g} m ({res.mode} -> {res.choice}: {res.reason})")
     kw = {}
     if not args.numpy_downsample:
         try:
@@ -99,7 +103,9 @@ def main() -> None:
     wall = time.perf_counter() - t0
     rows = frames[args.warmup:]
     print(f"\n{len(frames)} scans, wall {wall:.1f} s (includes decoding), "
-          f"{(frames[-1].stamp_s - frames[0].stamp_s) / wall:.2f}x real time\n")
+          f"{(frames[-1].stamp_s - frames[0].stamp_s) / wall:.2f}x real time; Taichi threads "
+          f"{args.threads or 'all'}, stage clock {args.clock}, load average at the end "
+          f"{' / '.join(f'{x:.1f}' for x in os.getloadavg())} (1 / 5 / 15 min)\n")
     print("| stage | median ms | p95 ms | max ms |\n|---|---|---|---|")
     for st in rows[0].timings:
         v = np.array([f.timings[st] for f in rows])

@@ -149,6 +149,44 @@ def resolve_calibration(source_calibration: dict, cfg: Config) -> dict:
     return calib
 
 
+def first_scans(dataset: str | Path, cfg: Config, n: int, max_records: int = 20_000) -> list:
+    """The first `n` LiDAR scans of a recording (a second, LiDAR-only pass over its start), [] when
+    the recording cannot be read that way."""
+    from .io.sources import open_source  # noqa: PLC0415
+
+    scans: list = []
+    try:
+        probe = open_source(dataset, io_config=cfg.io, roles=("lidar",))
+    except (R2liveError, OSError) as exc:
+        log.warning("map resolution: cannot re-open %s for the first scans (%s)", dataset, exc)
+        return scans
+    try:
+        for i, rec in enumerate(probe):
+            if isinstance(rec, LidarScan) and len(rec.points_xyz):
+                scans.append(rec)
+            if len(scans) >= n or i >= max_records:
+                break
+    except (R2liveError, OSError) as exc:
+        log.warning("map resolution: reading the first scans of %s failed (%s)", dataset, exc)
+    finally:
+        probe.close()
+    return scans
+
+
+def resolve_map_config(dataset: str | Path, cfg: Config, calibration: dict | None = None):
+    """(config with the odometry-map resolution resolved, `MapResolution`) for a recording:
+    map.resolution auto measures the first map.auto_probe_scans scans of the recording (from its
+    start, whatever `run`'s start_s), see r2live_ti/map/resolution.py."""
+    from .map.resolution import apply_resolution, resolve_map_resolution  # noqa: PLC0415
+
+    auto = cfg.map.resolution == "auto" and cfg.map.voxel_size_m == type(cfg.map)().voxel_size_m
+    scans = first_scans(dataset, cfg, cfg.map.auto_probe_scans) if auto else []
+    res = resolve_map_resolution(cfg, scans, calibration)
+    log.info("odometry map: voxel %.3g m, neighbour radius %.3g m, capacity %d voxels (map.resolution %s -> %s: %s)",
+             res.voxel_size_m, res.max_knn_dist_m, res.capacity_voxels, res.mode, res.choice, res.reason)
+    return apply_resolution(cfg, res), res
+
+
 def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | None = None, *,
         use_camera: bool = True, start_s: float | None = None, end_s: float | None = None,
         on_progress: Callable[[Progress], None] | None = None, stop: threading.Event | None = None,
@@ -160,7 +198,9 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     `calibration_overrides`: canonical calibration keys replacing the recording's (e.g.
     {"camera_time_offset_s": 0.0} to start the sliding window's t_d estimate from zero when the
     recording carries the true offset). report.json's "calibration" holds the final camera-IMU
-    extrinsic and camera time offset of the estimator.
+    extrinsic and camera time offset of the estimator; "map_resolution" the odometry-map voxel size,
+    neighbour radius and capacity used and why (map.resolution auto measures the recording's first
+    scans, `resolve_map_config`); config.yaml holds the resolved values.
     """
     from .estimator import Estimator  # noqa: PLC0415 - keeps `import r2live_ti.pipeline` light
     from .io.sources import open_source  # noqa: PLC0415
@@ -175,14 +215,18 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     src = open_source(dataset, io_config=cfg.io, roles=roles)
     calib = resolve_calibration(src.calibration(), cfg)
     calib.update(calibration_overrides or {})
-    _write_text(out / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
-    # 2. estimator and its map, events collected
+    # 2. map resolution (map.resolution auto: measured on the first scans), the resolved config written
+    cfg, map_res = resolve_map_config(dataset, cfg, calib)
+    _write_text(out / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False)
+                + f"# map.resolution {map_res.mode}: {map_res.choice} ({map_res.reason}); the values above are the resolved ones\n")
+    # 3. estimator and its map, events collected
     lidar_map = VoxelMap(cfg.map, cfg.lidar, backend=backend)
     downsampler = VoxelDownsampler() if backend == "taichi" else None   # same indices as the NumPy path
     est = Estimator(cfg, calib, lidar_map, camera=use_camera, downsampler=downsampler)
     stop = stop or threading.Event()
     state = _RunState(src, est, cfg, use_camera=use_camera and cfg.camera.enabled)
     state.calib = calib
+    state.map_resolution = map_res.as_dict()
     state.spool_dir = out
     if cfg.output.write_map:
         from .map.dense_map import DenseMap  # noqa: PLC0415
@@ -234,6 +278,7 @@ class _RunState:
         self.counts = {"imu": 0, "lidar": 0, "camera": 0, "ground_truth": 0}
         self.errors: list[str] = []
         self.calib: dict = {}
+        self.map_resolution: dict = {}
         self.wall_s = 0.0
         self.last_stamp_s = 0.0
 
@@ -355,6 +400,7 @@ def _report(st: _RunState, n_frames: int, timings: list[dict], traj, cfg: Config
         "source_damage": st.src.report.as_dict(),
         "warnings": list(st.src.report.warnings),
         "error_state": cfg.filter.error_state,
+        "map_resolution": st.map_resolution,
     }
     if hasattr(st.est, "summary"):
         report["estimator"] = st.est.summary()
@@ -363,6 +409,7 @@ def _report(st: _RunState, n_frames: int, timings: list[dict], traj, cfg: Config
     if win is not None:
         cpu = np.asarray(win.runner.solve_cpu_ms, float)
         report["window"] = {**vars(win.stats), "threaded": bool(win.runner.threaded),
+                            "worker": win.runner.mode,
                             "solve_cpu_ms_median": float(np.median(cpu)) if cpu.size else None,
                             "solve_cpu_ms_p95": float(np.percentile(cpu, 95)) if cpu.size else None}
     if len(st.gt) and len(traj.stamps_s) >= 3:
