@@ -4,10 +4,13 @@
     python3 benchmarks/bench_frontend.py --motion none         # the recording as it is (nearly static)
     python3 benchmarks/bench_frontend.py --detector fast --features 200 --repeat 3
     python3 benchmarks/bench_frontend.py --baseline-rev HEAD   # before/after columns, same process
+    python3 benchmarks/bench_frontend.py --baseline-rev HEAD --set redetect_ratio=0.7 --set redetect_every=4
 
-With --baseline-rev, tracker.py and landmarks.py of that git revision are loaded beside the working
-tree's and every timed pass alternates between the two, so the ratio column compares them under the
-same load (the machine is shared and noisy; absolute numbers move, the ratios much less).
+With --baseline-rev, tracker.py, camera_model.py and landmarks.py of that git revision are loaded
+beside the working tree's and every timed pass alternates between the two, frame by frame, so the
+ratio column compares them under the same load (the machine is shared and noisy; absolute numbers
+move, the ratios much less). --set KEY=VALUE (repeatable, YAML value) changes a CameraConfig field
+of the working tree's tracker only (the baseline keeps the defaults).
 
 Images: the 95 EuRoC V1_01 cam0 frames (../shared/data/euroc_v1_01_micro), resized to 640x512
 (the camera model is scaled to match). The first 4.7 s of V1_01 hardly move, so by default each
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import subprocess
 import sys
 import tempfile
@@ -83,10 +87,11 @@ def load_frames(motion: str, zoom: float = 1.35):
 
 
 def load_baseline(rev: str):
-    """(FeatureTracker, LandmarkManager) classes of git revision `rev`, loaded as sibling modules."""
+    """(FeatureTracker, LandmarkManager, CameraModel) classes of git revision `rev`, loaded as sibling
+    modules (the baseline tracker is handed a camera of the baseline CameraModel class)."""
     repo = Path(__file__).resolve().parents[1]
     out = {}
-    for name in ("tracker", "landmarks"):
+    for name in ("camera_model", "tracker", "landmarks"):
         src = subprocess.run(["git", "show", f"{rev}:r2live_ti/estimator/vision/{name}.py"], cwd=repo,
                              capture_output=True, text=True, check=True).stdout
         path = Path(tempfile.mkdtemp(prefix="bench_frontend_")) / f"_{name}_baseline.py"
@@ -96,18 +101,19 @@ def load_baseline(rev: str):
         sys.modules[spec.name] = mod
         spec.loader.exec_module(mod)
         out[name] = mod
-    return out["tracker"].FeatureTracker, out["landmarks"].LandmarkManager
+    return out["tracker"].FeatureTracker, out["landmarks"].LandmarkManager, out["camera_model"].CameraModel
 
 
 def bench_tracker(cam, imgs, cfg, repeat, variants):
-    """variants: {name: FeatureTracker class}; timed passes alternate between them."""
+    """variants: {name: (FeatureTracker class, camera, config)}; the variants' trackers run side by
+    side, alternating frame by frame (order flipped every frame), so they see the same load."""
     stages = {v: {k: [] for k in ("detect", "klt", "ransac", "total")} for v in variants}
     counts, life = {v: [] for v in variants}, {}
     for rep in range(repeat + 1):                 # pass 0 warms up OpenCV
-        for v, cls in variants.items():
-            tr = cls(cam, cfg)
-            for k, img in enumerate(imgs):
-                f = tr.track(0.05 * k, img)
+        trackers = {v: cls(c, vcfg) for v, (cls, c, vcfg) in variants.items()}
+        for k, img in enumerate(imgs):
+            for v in (list(variants) if k % 2 == 0 else list(variants)[::-1]):
+                f = trackers[v].track(0.05 * k, img)
                 if rep == 0 and v == "now":
                     for i in f.ids:
                         life[int(i)] = life.get(int(i), 0) + 1
@@ -172,20 +178,32 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=2, help="timed passes over the 95 frames")
     ap.add_argument("--threads", type=int, default=-1, help="cv2.setNumThreads (-1 = OpenCV default)")
     ap.add_argument("--baseline-rev", default="", help="git revision to compare with (e.g. HEAD)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="CameraConfig override for the working tree's tracker (YAML value), repeatable")
     args = ap.parse_args()
     if not (EUROC / "mav0" / "cam0" / "data.csv").is_file():
         print(f"EuRoC micro recording not found at {EUROC}", file=sys.stderr)
         return 1
     if args.threads >= 0:
         cv2.setNumThreads(args.threads)
+    import dataclasses
+
+    import yaml
+
     cfg = CameraConfig(max_features=args.features, detector=args.detector)
+    extra = {k: yaml.safe_load(v) for k, _, v in (o.partition("=") for o in args.overrides)}
     cam, imgs = load_frames(args.motion)
-    variants, managers = {"now": FeatureTracker}, {"now": LandmarkManager}
+    variants = {"now": (FeatureTracker, cam, dataclasses.replace(cfg, **extra))}
+    managers = {"now": LandmarkManager}
     if args.baseline_rev:
-        variants["base"], managers["base"] = load_baseline(args.baseline_rev)
+        tracker_cls, managers["base"], cam_cls = load_baseline(args.baseline_rev)
+        base_cam = cam_cls(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.distortion_model,
+                           cam.distortion)
+        variants["base"] = (tracker_cls, base_cam, cfg)
     stages, counts, lengths = bench_tracker(cam, imgs, cfg, args.repeat, variants)
     print(f"front end: {len(imgs)} EuRoC cam0 frames at {W}x{H}, motion={args.motion}, detector={args.detector}, "
-          f"max_features={args.features}, OpenCV {cv2.__version__} ({cv2.getNumThreads()} threads)")
+          f"max_features={args.features}, OpenCV {cv2.__version__} ({cv2.getNumThreads()} threads), "
+          f"overrides {extra or '-'}, load average {os.getloadavg()[0]:.1f}")
     for v, c in counts.items():
         print(f"[{v}] features/frame {c[:, 0].mean():.0f}, tracked {c[:, 1].mean():.0f}, new {c[:, 2].mean():.1f}, "
               f"frames detecting {100 * (c[:, 2] > 0).mean():.0f} %, keyframes {100 * c[:, 3].mean():.0f} %")

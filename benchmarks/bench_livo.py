@@ -4,6 +4,8 @@
     python benchmarks/bench_livo.py --only tunnel demo       # a subset
     python benchmarks/bench_livo.py --cache /tmp/v3cache --json out.json
     python benchmarks/bench_livo.py --extrinsic              # online extrinsic from 2 deg / 5 cm off
+    python benchmarks/bench_livo.py --only tunnel demo --seeds 1 2 3 --livo-only --threads 1 \
+        --set camera.detector=fast                           # a front-end variant on three seeds
 
 Cases (name: scenario, seed, seconds, faults):
     tunnel          tunnel 1 35 s            (LiDAR-degenerate along the corridor axis)
@@ -16,9 +18,18 @@ Cases (name: scenario, seed, seconds, faults):
 T_IC perturbed by 2 deg and 5 cm, run with and without camera.anchor_landmarks (window off); prints
 the extrinsic error against time (the convergence curve) and the final error.
 
+--seeds replaces each case's seed (one recording per seed, cached as <file>_seed<k>.mcap unless
+it is the case's own seed); --set SECTION.KEY=VALUE (repeatable, VALUE parsed as YAML) overrides
+the configuration of every run; --livo-only skips the LIO runs; --threads caps Taichi's CPU threads
+(accuracy is thread-independent; 1 disturbs other work on a shared machine least).
+
 Each recording runs twice through `r2live_ti.pipeline.run` (use_camera False / True). Prints a
 markdown accuracy table (ATE after SE(3) alignment, max error, frames, divergence flags) and the
-per-image camera-update stage times (ms, median / p95 / max after `--warmup` images). Recordings
+per-image camera-update stage times (ms, median / p95 / max after `--warmup` images) with the
+median number of tracked features and of landmarks used. Stages (estimator.vio / estimator.py):
+propagate (IMU propagation to the image time), track (KLT, RANSAC, detection), visible, models,
+update (ESIKF iterations), depth (LiDAR z-buffer at keyframes), landmarks (triangulation /
+depth priors), other (total minus the named stages), total (the whole camera step). Recordings
 are simulated once (JPEG images) into the cache folder; delete it to re-simulate.
 """
 from __future__ import annotations
@@ -45,16 +56,19 @@ CASES = {
 FILES = {"tunnel": "tunnel_s1_35.mcap", "tunnel20": "tunnel_s1_20.mcap", "demo": "demo_s3_14.mcap",
          "demo_camblock": "demo_s3_14_camblock.mcap", "demo_lidarblock": "demo_s3_14_lidarblock.mcap",
          "aggressive9": "aggressive_s5_9.mcap"}
-STAGES = ("track", "visible", "models", "landmarks", "propagate", "total")
+STAGES = ("propagate", "track", "visible", "models", "update", "depth", "landmarks", "window", "other", "total")
 
 
-def recording(name: str, cache: Path) -> Path:
-    """The cached recording of case `name` (simulated on first use)."""
+def recording(name: str, cache: Path, seed: int | None = None) -> Path:
+    """The cached recording of case `name` (simulated on first use), optionally with another seed."""
     from r2live_ti.sim import simulate
 
     path = cache / FILES[name]
+    if seed is not None and seed != CASES[name]["seed"]:
+        path = path.with_name(f"{path.stem}_seed{seed}.mcap")
     if not path.exists():
         kw = dict(CASES[name])
+        kw["seed"] = kw["seed"] if seed is None else int(seed)
         sc = kw.pop("scenario")
         cache.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
@@ -63,7 +77,7 @@ def recording(name: str, cache: Path) -> Path:
     return path
 
 
-def run_case(path: Path, use_camera: bool) -> dict:
+def run_case(path: Path, use_camera: bool, config=None) -> dict:
     """One pipeline run: accuracy, counts, divergence and the camera-frame timing rows."""
     import csv
 
@@ -71,7 +85,7 @@ def run_case(path: Path, use_camera: bool) -> dict:
 
     out = Path(tempfile.mkdtemp(prefix="livo_"))
     t0 = time.perf_counter()
-    res = run(path, out, use_camera=use_camera)
+    res = run(path, out, config, use_camera=use_camera)
     wall = time.perf_counter() - t0
     acc = res.report.get("accuracy", {})
     with open(out / "health.csv") as fh:
@@ -83,14 +97,24 @@ def run_case(path: Path, use_camera: bool) -> dict:
     return {"ate_rmse_m": acc.get("ate_rmse_m"), "ate_max_m": acc.get("ate_max_m"),
             "rot_rmse_deg": acc.get("ate_rot_rmse_deg"), "frames": res.report["counts"]["frames"],
             "diverged": diverged, "wall_s": wall, "camera_timings": timings,
-            "n_used": [float(h["n_used"]) for h in health if h.get("kind") == "camera" and h.get("n_used")]}
+            "n_used": [float(h["n_used"]) for h in health if h.get("kind") == "camera" and h.get("n_used")],
+            "n_tracked": [float(h["n_tracked"]) for h in health if h.get("kind") == "camera" and h.get("n_tracked")]}
+
+
+def _stage_values(r: dict, s: str) -> float | None:
+    if s == "other":                                  # total minus the named stages
+        if r.get("total") in (None, ""):
+            return None
+        return float(r["total"]) - sum(float(r[k]) for k in STAGES if k not in ("other", "total")
+                                       and r.get(k) not in (None, ""))
+    return None if r.get(s) in (None, "") else float(r[s])
 
 
 def stage_rows(timings: list[dict], warmup: int) -> list[list]:
     rows = []
     t = timings[warmup:]
     for s in STAGES:
-        v = np.array([float(r[s]) for r in t if r.get(s) not in (None, "")])
+        v = np.array([x for r in t if (x := _stage_values(r, s)) is not None])
         if v.size:
             rows.append([s, f"{np.median(v):.2f}", f"{np.percentile(v, 95):.2f}", f"{v.max():.2f}", v.size])
     return rows
@@ -152,6 +176,24 @@ def extrinsic_main(cache: Path) -> None:
                      for r in rows[::step] + rows[-1:]]))
 
 
+def overrides_config(overrides: list[str]):
+    """Config with SECTION.KEY=VALUE overrides (VALUE parsed as YAML), or None without any."""
+    if not overrides:
+        return None
+    import yaml
+
+    from r2live_ti.config import Config, replace
+
+    sections: dict = {}
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot:
+            raise SystemExit(f"--set expects SECTION.KEY=VALUE, got {item!r}")
+        sections.setdefault(section, {})[name] = yaml.safe_load(value)
+    return replace(Config(), **sections)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "r2live_livo_cache")
@@ -160,33 +202,45 @@ def main() -> None:
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--json", type=Path, help="also write the numbers as JSON")
     ap.add_argument("--extrinsic", action="store_true", help="run the extrinsic convergence experiment only")
+    ap.add_argument("--seeds", type=int, nargs="*", help="seeds replacing each case's own seed")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="configuration override for every run (VALUE parsed as YAML), repeatable")
+    ap.add_argument("--livo-only", action="store_true", help="skip the LIO runs")
+    ap.add_argument("--threads", type=int, default=0, help="Taichi CPU threads (0 = Taichi's default)")
     args = ap.parse_args()
 
     from r2live_ti import runtime
-    runtime.init(args.arch)
+    runtime.init(args.arch, cpu_max_num_threads=args.threads or None)
     if args.extrinsic:
         extrinsic_main(args.cache)
         return
+    config = overrides_config(args.overrides)
     rows, timing_tables, dump = [], [], {}
     for name in args.only:
-        path = recording(name, args.cache)
         c = CASES[name]
-        for cam in (False, True):
-            r = run_case(path, cam)
-            mode = "LIVO" if cam else "LIO"
-            dump[f"{name}/{mode}"] = {k: v for k, v in r.items() if k != "camera_timings"}
-            rows.append([name, c["seed"], f"{c['duration_s']:g}", c["faults"] or "-", mode, _f(r["ate_rmse_m"]),
-                         _f(r["ate_max_m"]), _f(r["rot_rmse_deg"], 2), r["frames"], r["diverged"], f"{r['wall_s']:.0f}"])
-            if cam and r["camera_timings"]:
-                timing_tables.append((name, stage_rows(r["camera_timings"], args.warmup),
-                                      np.median(r["n_used"]) if r["n_used"] else float("nan")))
-                dump[f"{name}/LIVO"]["stages"] = stage_rows(r["camera_timings"], args.warmup)
-            print(f"{name} {mode}: ATE {_f(r['ate_rmse_m'])} m ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
-    print("\n## Accuracy (ATE after SE(3) alignment)\n")
+        for seed in (args.seeds or [c["seed"]]):
+            path = recording(name, args.cache, seed)
+            for cam in ((True,) if args.livo_only else (False, True)):
+                r = run_case(path, cam, config)
+                mode = "LIVO" if cam else "LIO"
+                key = f"{name}/s{seed}/{mode}"
+                dump[key] = {k: v for k, v in r.items() if k != "camera_timings"}
+                rows.append([name, seed, f"{c['duration_s']:g}", c["faults"] or "-", mode, _f(r["ate_rmse_m"]),
+                             _f(r["ate_max_m"]), _f(r["rot_rmse_deg"], 2), r["frames"], r["diverged"],
+                             f"{r['wall_s']:.0f}"])
+                if cam and r["camera_timings"]:
+                    med = (lambda v: float(np.median(v)) if v else float("nan"))
+                    timing_tables.append((f"{name} seed {seed}", stage_rows(r["camera_timings"], args.warmup),
+                                          med(r["n_used"]), med(r["n_tracked"])))
+                    dump[key]["stages"] = stage_rows(r["camera_timings"], args.warmup)
+                print(f"{name} seed {seed} {mode}: ATE {_f(r['ate_rmse_m'])} m ({r['wall_s']:.0f} s)", file=sys.stderr,
+                      flush=True)
+    print(f"\n## Accuracy (ATE after SE(3) alignment){' with ' + ', '.join(args.overrides) if args.overrides else ''}\n")
     print(table(["case", "seed", "s", "faults", "mode", "ATE rmse m", "ATE max m", "rot rmse deg", "frames",
                  "diverged", "wall s"], rows))
-    for name, trows, used in timing_tables:
-        print(f"\n## Per-image camera update, {name} (ms; median landmarks used {used:.0f})\n")
+    for name, trows, used, tracked in timing_tables:
+        print(f"\n## Per-image camera update, {name} (ms; median tracked features {tracked:.0f}, "
+              f"landmarks used {used:.0f})\n")
         print(table(["stage", "median", "p95", "max", "images"], trows))
     if args.json:
         args.json.write_text(json.dumps(dump, indent=2, default=float))

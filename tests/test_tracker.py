@@ -234,6 +234,128 @@ def test_flat_image_gives_no_features_and_bad_input_is_typed():
     assert len(tr.track(0.2, bgr)) > 0
 
 
+def test_spacing_equals_the_greedy_definition():
+    """Spacing keeps, longest track first (older id on ties), every track not within r - 1 px (on
+    the rounded pixel grid) of an already kept one: brute-force reference on clustered tracks."""
+    rng = np.random.default_rng(3)
+    cfg = CameraConfig(min_feature_dist_px=12.0)
+    tr = FeatureTracker(PINHOLE, cfg)
+    for trial in range(5):
+        px = np.concatenate([rng.uniform([0, 0], [W, H], (60, 2)), rng.uniform(200, 260, (40, 2))])
+        length = rng.integers(1, 6, len(px))
+        ids = rng.permutation(len(px)).astype(np.int64)
+        kept_ref: list[int] = []
+        for i in np.lexsort((ids, -length)):
+            if all(((np.round(px[i]) - np.round(px[j])) ** 2).sum() > 11 ** 2 for j in kept_ref):
+                kept_ref.append(int(i))
+        assert np.array_equal(tr._spacing(px, length, ids), np.sort(kept_ref))
+
+
+def test_redetect_settings_come_from_the_config(big_texture):
+    """camera.redetect_ratio / redetect_every reach the tracker (explicit arguments still win)."""
+    cfg = CameraConfig(max_features=100, keyframe_parallax_px=1e6, keyframe_min_tracked_ratio=0.0,
+                       redetect_ratio=0.5, redetect_every=10 ** 6)
+    lazy, eager = FeatureTracker(PINHOLE, cfg), FeatureTracker(PINHOLE, cfg, redetect_ratio=1.0, redetect_every=1)
+    assert (lazy.redetect_ratio, lazy.redetect_every, eager.redetect_ratio) == (0.5, 10 ** 6, 1.0)
+    new_lazy = new_eager = 0
+    for k in range(12):
+        img = _slide(big_texture, k)
+        fl, fe = lazy.track(0.05 * k, img), eager.track(0.05 * k, img)
+        assert fl.counts["tracked"] >= 50 or k == 0
+        new_lazy += fl.counts["new"] > 0
+        new_eager += fe.counts["new"] > 0
+        assert (fe.counts["new"] > 0) == (k == 0 or fe.counts["tracked"] < 100)
+    assert new_lazy == 1 and new_eager >= 4             # lazy: only the first frame (above half the budget)
+
+
+def test_band_detection_gives_the_whole_image_corners():
+    """camera.detect_strips > 1: the Shi-Tomasi corners computed in horizontal bands are those of
+    one goodFeaturesToTrack call on the whole image (same threshold, order and spacing), up to
+    suppression chains across band edges."""
+    from r2live_ti.estimator.vision.tracker import _gftt_strips
+
+    same = common = total = 0
+    for seed in range(4):
+        img = band_limited(20 + seed)
+        mask = np.full(img.shape, 255, np.uint8)
+        mask[:11], mask[-11:], mask[:, :11], mask[:, -11:] = 0, 0, 0, 0
+        cv2.circle(mask, (300, 250), 90, 0, -1)
+        ref = cv2.goodFeaturesToTrack(img, 600, 0.01, 20.0, mask=mask, blockSize=3).reshape(-1, 2)
+        got = _gftt_strips(img, mask, 600, 0.01, 20.0, 4)
+        same += np.array_equal(ref, got)
+        common += len({tuple(x) for x in ref} & {tuple(x) for x in got})
+        total += len(ref)
+        assert abs(len(got) - len(ref)) <= 0.03 * len(ref) and np.array_equal(got[0], ref[0])
+        assert mask[got[:, 1].astype(int), got[:, 0].astype(int)].all()
+    assert same >= 2 and common >= 0.97 * total
+    cfg = CameraConfig(detect_strips=4)
+    f_band, f_full = FeatureTracker(PINHOLE, cfg).track(0.0, img), FeatureTracker(PINHOLE).track(0.0, img)
+    assert len(f_band) == len(f_full) == 150
+
+
+def test_radtan_fast_paths_equal_the_generic_lens_functions():
+    """project / project_uv / project_xyz (1-D columns) and the radtan Newton undistortion agree
+    with the generic (N, 2) lens code: distort() of the normalised point and a Newton loop on
+    distort_jacobian()."""
+    cam = CameraModel(W, H, 430.0, 431.0, 319.5, 255.5, "radtan", (-0.28, 0.07, 2e-4, -1e-4, 0.01))
+    rng = np.random.default_rng(4)
+    P = np.column_stack([rng.normal(size=(500, 2)), rng.uniform(-0.5, 4.0, 500)])
+    P[:3, 2] = 0.0
+    front = P[:, 2] > 1e-9
+    ref = cam.distort(P[front, :2] / P[front, 2:3]) * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+    u, v = cam.project_uv(P)
+    assert np.array_equal(np.isnan(u), ~front) and np.array_equal(np.isnan(v), ~front)
+    np.testing.assert_array_equal(np.column_stack([u, v])[front], ref)
+    np.testing.assert_array_equal(cam.project(P), np.column_stack([u, v]))
+    np.testing.assert_array_equal(np.column_stack(cam.project_xyz(P[:, 0], P[:, 1], P[:, 2])), cam.project(P))
+    xy_d = rng.uniform(-0.6, 0.6, (300, 2))
+    x = xy_d.copy()
+    for _ in range(30):                                  # generic Newton on the (N, 2, 2) Jacobians
+        f, J = cam.distort_jacobian(x)
+        x = x - np.linalg.solve(J, (f - xy_d)[:, :, None])[:, :, 0]
+    got, ok = cam.undistort(xy_d, return_converged=True)
+    assert ok.all()
+    np.testing.assert_allclose(got, x, atol=1e-13)
+    np.testing.assert_allclose(cam.distort(got), xy_d, atol=1e-13)
+
+
+def test_lidar_depth_lookup_chunked_prepare_equals_one_pass():
+    """LidarDepthLookup.prepare works in chunks, on columns: the z-buffer equals the direct (N, 3)
+    computation (R_GC^T (P - p_GC), exact projection, floor, per-cell min / max) over several chunks."""
+    from r2live_ti.estimator import vio
+
+    cam = CameraModel(W, H, 430.0, 431.0, 319.5, 255.5, "radtan", (-0.12, 0.02, 1e-4, -2e-4))
+    rng = np.random.default_rng(5)
+    R_GC, p_GC = exp_so3(np.array([0.3, -0.2, 0.9])), np.array([3.0, -1.0, 0.5])
+    look = vio.LidarDepthLookup(cam, keep_scans=3)
+    scans = []
+    for _ in range(3):                                   # mostly in view (some behind, some outside)
+        z = rng.uniform(-2.0, 20.0, 4 * vio._CHUNK // 3 + 17)
+        q = np.column_stack([rng.uniform(-1.3, 1.3, z.size) * np.abs(z), rng.uniform(-1.1, 1.1, z.size) * np.abs(z), z])
+        scans.append(q @ R_GC.T + p_GC)
+    for s in scans:
+        look.add_points(s)
+
+    def reference(points):
+        p_C = (points - p_GC) @ R_GC
+        p_C = p_C[p_C[:, 2] > 0.05]
+        px = cam.project(p_C)
+        ok = cam.in_image(px)
+        uv, z = np.floor(px[ok]).astype(np.int64), p_C[ok, 2]
+        cell = (uv[:, 1] // look.cell_px) * look._ncols + uv[:, 0] // look.cell_px
+        zmin, zmax = np.full(look._zmin.size, np.inf), np.full(look._zmax.size, -np.inf)
+        np.minimum.at(zmin, cell, z)
+        np.maximum.at(zmax, cell, z)
+        return z.size, zmin, zmax
+
+    for points in (np.concatenate(scans), np.concatenate(scans[1:] + [scans[0][:500]])):
+        n, zmin, zmax = reference(points)
+        assert look.prepare(R_GC, p_GC) == n > 0.8 * vio._CHUNK          # over more than one chunk
+        np.testing.assert_array_equal(look._zmin, zmin)    # the same arithmetic: equal to the bit
+        np.testing.assert_array_equal(look._zmax, zmax)
+        look.add_points(scans[0][:500])                  # a 4th scan drops the first: rebuilt
+
+
 # ---- real images ------------------------------------------------------------------------------
 
 def _euroc_frames(n=None, camera="cam0"):

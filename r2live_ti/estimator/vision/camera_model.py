@@ -232,6 +232,8 @@ class CameraModel:
         return (out, ok) if return_converged else out
 
     def _undistort_newton(self, xy_d: np.ndarray):
+        if self.distortion_model == "radtan":
+            return _undistort_radtan(xy_d, self.distortion)
         x = xy_d.copy()
         err = np.full(len(x), np.inf)
         for _ in range(_NEWTON_ITERS):
@@ -270,7 +272,36 @@ class CameraModel:
         """(pixels (N, 2), d px / d p_C (N, 2, 3) in px/m), analytic (eq. (S10) with the lens)."""
         return self._project(points_C, jacobian=True)
 
+    def project_uv(self, points_C) -> tuple[np.ndarray, np.ndarray]:
+        """`project` as two (N,) arrays (u, v) in px (NaN for Z <= 1e-9 m): the same arithmetic on
+        1-D columns, without the (N, 2) packing (for the large LiDAR point sets)."""
+        P = np.asarray(points_C, dtype=np.float64).reshape(-1, 3)
+        return self.project_xyz(P[:, 0], P[:, 1], P[:, 2])
+
+    def project_xyz(self, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`project_uv` of points given as three (N,) coordinate columns in C (m)."""
+        front = Z > _MIN_Z
+        zs = np.where(front, Z, 1.0)
+        x, y = X / zs, Y / zs
+        if self.distortion_model == "radtan":
+            xd, yd = _radtan_xy(x, y, self.distortion)[:2]
+        elif self.distortion_model == "equidistant":
+            d = _equidistant(np.stack([x, y], axis=1), self.distortion, False)[0]
+            xd, yd = d[:, 0], d[:, 1]
+        else:
+            xd, yd = x, y
+        u, v = self.fx * xd + self.cx, self.fy * yd + self.cy
+        if not front.all():
+            u[~front] = np.nan
+            v[~front] = np.nan
+        return u, v
+
     def _project(self, points_C, jacobian: bool):
+        if not jacobian:
+            u, v = self.project_uv(points_C)
+            px = np.empty((u.size, 2))
+            px[:, 0], px[:, 1] = u, v
+            return px, None
         P = np.asarray(points_C, dtype=np.float64).reshape(-1, 3)
         z = P[:, 2]
         front = z > _MIN_Z
@@ -322,24 +353,61 @@ def _solve2(J: np.ndarray, e: np.ndarray) -> np.ndarray:
     return dx
 
 
-def _radtan(xy: np.ndarray, coeffs: tuple, jacobian: bool):
+def _radtan_xy(x: np.ndarray, y: np.ndarray, coeffs: tuple):
+    """Radial-tangential distortion of 1-D columns: (x_d, y_d, r^2, radial factor)."""
     k1, k2, p1, p2 = coeffs[:4]
     k3 = coeffs[4] if len(coeffs) > 4 else 0.0
-    x, y = xy[:, 0], xy[:, 1]
     r2 = x * x + y * y
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
     yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return xd, yd, r2, radial
+
+
+def _radtan_jac(x, y, r2, radial, coeffs: tuple):
+    """Entries (J00, J01 = J10, J11) of d x_d / d x_n of the radial-tangential model."""
+    k1, k2, p1, p2 = coeffs[:4]
+    k3 = coeffs[4] if len(coeffs) > 4 else 0.0
+    drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)         # d radial / d r^2
+    j00 = radial + 2.0 * x * x * drad + 2.0 * p1 * y + 6.0 * p2 * x
+    j01 = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
+    j11 = radial + 2.0 * y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x
+    return j00, j01, j11
+
+
+def _radtan(xy: np.ndarray, coeffs: tuple, jacobian: bool):
+    x, y = xy[:, 0], xy[:, 1]
+    xd, yd, r2, radial = _radtan_xy(x, y, coeffs)
     out = np.stack([xd, yd], axis=1)
     if not jacobian:
         return out, None
-    drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)         # d radial / d r^2
     J = np.empty((len(xy), 2, 2))
-    J[:, 0, 0] = radial + 2.0 * x * x * drad + 2.0 * p1 * y + 6.0 * p2 * x
-    J[:, 0, 1] = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
+    J[:, 0, 0], J[:, 0, 1], J[:, 1, 1] = _radtan_jac(x, y, r2, radial, coeffs)
     J[:, 1, 0] = J[:, 0, 1]
-    J[:, 1, 1] = radial + 2.0 * y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x
     return out, J
+
+
+def _undistort_radtan(xy_d: np.ndarray, coeffs: tuple):
+    """Newton inversion of the radial-tangential model on 1-D columns (the steps of the generic
+    loop in CameraModel._undistort_newton with _solve2, without the (N, 2, 2) Jacobian arrays)."""
+    xd0, yd0 = xy_d[:, 0].copy(), xy_d[:, 1].copy()
+    x, y = xd0.copy(), yd0.copy()
+    err = np.full(len(x), np.inf)
+    for _ in range(_NEWTON_ITERS):
+        fx, fy, r2, radial = _radtan_xy(x, y, coeffs)
+        e0, e1 = fx - xd0, fy - yd0
+        err = np.maximum(np.abs(e0), np.abs(e1)) if len(x) else err
+        if not len(x) or err.max() < _NEWTON_TOL:
+            break
+        a, b, d = _radtan_jac(x, y, r2, radial, coeffs)
+        det = a * d - b * b                              # _solve2 with c = b
+        ok = np.abs(det) > 1e-300
+        det = np.where(ok, det, 1.0)
+        dx, dy = (d * e0 - b * e1) / det, (-b * e0 + a * e1) / det
+        x, y = x - np.where(ok, dx, 0.0), y - np.where(ok, dy, 0.0)
+    out = np.stack([x, y], axis=1)
+    ok = np.isfinite(out).all(axis=1) & (err < 1e-9)
+    return out, ok
 
 
 def _theta_d(th: np.ndarray, k: tuple) -> tuple[np.ndarray, np.ndarray]:

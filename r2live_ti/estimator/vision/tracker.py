@@ -24,8 +24,11 @@ keyframes of the sliding window feed the camera update and new tracks get triang
    Why keyframes: only keyframe observations position landmarks (landmarks.py), so a corner
    found on an ordinary frame is of no use before the next keyframe; detecting there instead
    gives the landmarks the same first observation and skips the full-image corner response
-   (about half of the per-image time) on most frames. The defaults (1.0, every frame) keep
-   detecting on every frame that misses a feature; see _REDETECT_RATIO.
+   (about a third of the per-image tracking time) on most frames. camera.redetect_ratio 1.0 with
+   camera.redetect_every 1 detects on every frame that misses a feature (as before); see
+   _REDETECT_RATIO. Opt-in camera.detect_strips > 1 computes the Shi-Tomasi corners in horizontal
+   bands (_gftt_strips): the same tracks on all 680 tunnel images, detection 0.88x the time on a
+   machine loaded 4-5x its cores; it processes ~1.5x the pixels, so it can be slower on an idle one.
 
 Everything is deterministic (OpenCV's RANSAC uses a fixed seed; ties are broken by position).
 Stage times in ms are returned with every frame.
@@ -51,11 +54,12 @@ __all__ = ["FeatureTracker", "TrackFrame", "to_gray", "klt_match", "ransac_inlie
 _BORDER_PX = 1.0
 _RANSAC_CONFIDENCE = 0.999
 _MIN_RANSAC_POINTS = 8
-# Default: detect on every frame that misses a feature (as before). redetect_ratio=0.7,
-# redetect_every=4 halves the tracker time on the tunnel run (detection on 36 % of the frames) but
-# moved its LIVO ATE from 0.289 to 0.322 m in one seeded run, so it is opt-in until that is understood.
-_REDETECT_RATIO = 1.0              # ordinary frames detect when fewer tracks than this x max_features
-_REDETECT_EVERY = 1                # ... or when this many frames passed since the last detection
+# Default (camera.redetect_ratio / redetect_every): ordinary frames detect below 0.7 x max_features
+# or every 4th frame; keyframes always do. On the tunnel run detection drops from 95 % to 40 % of the
+# frames (tracking 0.64-0.73x the time, same process). 1.0 / 1 = the former behaviour.
+_REDETECT_RATIO = 0.7              # ordinary frames detect when fewer tracks than this x max_features
+_REDETECT_EVERY = 4                # ... or when this many frames passed since the last detection
+_DETECT_STRIPS = 1                 # Shi-Tomasi response computed in this many horizontal bands
 
 
 def to_gray(image: np.ndarray, encoding: str = "mono8") -> np.ndarray:
@@ -112,13 +116,17 @@ class FeatureTracker:
     `redetect_ratio` (0..1): ordinary frames detect new corners only when fewer than this
     fraction of max_features tracks are left, or when `redetect_every` frames have passed since
     the last detection (keyframes always fill the budget; redetect_every=1 = detect whenever a
-    feature is missing)."""
+    feature is missing); both default to camera.redetect_ratio / camera.redetect_every."""
 
     def __init__(self, camera: CameraModel, config: CameraConfig | None = None, *,
-                 mask: np.ndarray | None = None, clahe: bool = False, redetect_ratio: float = _REDETECT_RATIO,
-                 redetect_every: int = _REDETECT_EVERY):
+                 mask: np.ndarray | None = None, clahe: bool = False, redetect_ratio: float | None = None,
+                 redetect_every: int | None = None):
         self.camera = camera
         self.cfg = config or CameraConfig()
+        if redetect_ratio is None:
+            redetect_ratio = getattr(self.cfg, "redetect_ratio", _REDETECT_RATIO)
+        if redetect_every is None:
+            redetect_every = getattr(self.cfg, "redetect_every", _REDETECT_EVERY)
         if not 0.0 <= float(redetect_ratio) <= 1.0:
             raise CalibrationError(f"redetect_ratio must be within [0, 1], got {redetect_ratio}")
         self.redetect_ratio = float(redetect_ratio)
@@ -129,9 +137,7 @@ class FeatureTracker:
         self._static_mask = None if mask is None else np.where(np.asarray(mask) > 0, 255, 0).astype(np.uint8)
         self._clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)) if clahe else None
         self._fast = cv2.FastFeatureDetector_create(int(self.cfg.fast_threshold), True)
-        win = int(self.cfg.klt_window_px)
-        self._lk = dict(winSize=(win, win), maxLevel=int(self.cfg.klt_levels),
-                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+        self._lk = _lk_params(self.cfg)
         self.reset()
 
     def reset(self) -> None:
@@ -259,8 +265,8 @@ class FeatureTracker:
             return np.arange(n)
         r = max(1, int(round(self.cfg.min_feature_dist_px)))
         uv = np.round(px)
-        d2 = ((uv[:, None, :] - uv[None, :, :]) ** 2).sum(axis=2)
-        close = d2 <= (r - 1) ** 2                           # inside the disk of radius r - 1 px
+        du, dv = uv[:, 0, None] - uv[None, :, 0], uv[:, 1, None] - uv[None, :, 1]
+        close = du * du + dv * dv <= (r - 1) ** 2            # inside the disk of radius r - 1 px
         np.fill_diagonal(close, False)
         if not close.any():
             return np.arange(n)
@@ -312,6 +318,10 @@ class FeatureTracker:
             resp = np.array([k.response for k in kps])
             order = np.lexsort((pts[:, 0], pts[:, 1], -resp))      # ties broken by position
             return pts[order][: 4 * cap]
+        strips = int(getattr(self.cfg, "detect_strips", _DETECT_STRIPS))
+        if strips > 1:
+            return _gftt_strips(img, mask, cap, float(self.cfg.gftt_quality), float(self.cfg.min_feature_dist_px),
+                                strips)
         c = cv2.goodFeaturesToTrack(img, maxCorners=cap, qualityLevel=float(self.cfg.gftt_quality),
                                     minDistance=float(self.cfg.min_feature_dist_px), mask=mask, blockSize=3)
         return np.zeros((0, 2)) if c is None else c.reshape(-1, 2).astype(np.float64)
@@ -349,6 +359,53 @@ class FeatureTracker:
         return bool(parallax >= self.cfg.keyframe_parallax_px or few), parallax
 
 
+def _gftt_strips(img: np.ndarray, mask: np.ndarray, cap: int, quality: float, min_dist: float,
+                 strips: int) -> np.ndarray:
+    """Shi-Tomasi corners (K, 2), strongest first, computed in `strips` horizontal bands.
+
+    Meant to return the corners of one cv2.goodFeaturesToTrack call on the whole image (minimum-
+    eigenvalue response, 3x3 non-maximum suppression, quality relative to the strongest corner in
+    the mask, greedy minimum distance, at most `cap`). Why: the full-image response (float images
+    of several MB) falls out of the cache on a busy machine; bands of ~130 rows stay in it. Each
+    band is run with `_band_margin(min_dist)` rows of context above and below, which are candidates
+    too (so the minimum distance and the suppression at the band's edges see the corners beyond
+    them), and keeps the corners in its own rows. The global quality threshold is applied after
+    merging (each band's strongest corner is the maximum response of its mask, so their maximum is
+    the image's); corners under it are weaker than all the kept ones and cannot have removed any.
+    A difference remains only where a chain of minimum-distance suppressions is longer than the
+    margin (8 of 98 tunnel images with random masks, none of the 680 tunnel frames' final tracks)."""
+    h = img.shape[0]
+    edges = np.linspace(0, h, strips + 1).round().astype(int)
+    margin = _band_margin(min_dist)
+    pts, qual = [], []
+    for a, b in zip(edges[:-1], edges[1:]):
+        a0, b0 = max(0, a - margin), min(h, b + margin)
+        m = mask[a0:b0]
+        if not m[a - a0:b - a0].any():
+            continue
+        c, q = cv2.goodFeaturesToTrackWithQuality(img[a0:b0], 2 * cap, quality, min_dist, m,   # margins
+                                                  blockSize=3)                                   # included
+        if c is None or not len(c):
+            continue
+        c = c.reshape(-1, 2).astype(np.float64)
+        c[:, 1] += a0
+        own = (c[:, 1] >= a) & (c[:, 1] < b)
+        pts.append(c[own])
+        qual.append(np.asarray(q, np.float64).ravel()[own])
+    if not pts:
+        return np.zeros((0, 2))
+    pts, qual = np.concatenate(pts), np.concatenate(qual)
+    order = np.argsort(-qual, kind="stable")
+    order = order[qual[order] > quality * qual[order[0]]]          # the whole image's threshold
+    return pts[order[:cap]]
+
+
+def _band_margin(min_dist: float) -> int:
+    """Rows of context of a detection band: two minimum distances plus the 2-row response and
+    1-row suppression footprints."""
+    return int(math.ceil(2.0 * min_dist)) + 4
+
+
 def _select(cand: np.ndarray, cells: np.ndarray, mask: np.ndarray, have: np.ndarray, quota: int,
             budget: int, radius: int) -> np.ndarray:
     """Indices of the chosen candidates (strongest first): pass 1 fills every grid cell up to
@@ -373,14 +430,20 @@ def _select(cand: np.ndarray, cells: np.ndarray, mask: np.ndarray, have: np.ndar
     return np.asarray(chosen, np.int64)
 
 
+def _lk_params(cfg: CameraConfig) -> dict:
+    """cv2.calcOpticalFlowPyrLK keyword arguments of a CameraConfig."""
+    win = int(cfg.klt_window_px)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(getattr(cfg, "klt_max_iterations", 30)),
+            float(getattr(cfg, "klt_epsilon_px", 0.01)))
+    return dict(winSize=(win, win), maxLevel=int(cfg.klt_levels), criteria=crit)
+
+
 def klt_match(img_a: np.ndarray, img_b: np.ndarray, px_a: np.ndarray, config: CameraConfig | None = None,
               px_b_init: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal KLT of pixels `px_a` (N, 2) from grey image a into b (e.g. a stereo pair) with the
     forward-backward check of `config`. Returns (px_b (N, 2), ok (N,) bool)."""
     cfg = config or CameraConfig()
-    win = int(cfg.klt_window_px)
-    lk = dict(winSize=(win, win), maxLevel=int(cfg.klt_levels),
-              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    lk = _lk_params(cfg)
     px_a = np.asarray(px_a, np.float64).reshape(-1, 2)
     if len(px_a) == 0:
         return np.zeros((0, 2)), np.zeros(0, bool)
