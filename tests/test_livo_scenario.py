@@ -83,10 +83,17 @@ def demo_lidarblock(tmp_path_factory, ti_cpu):
 
 @slow
 def test_tunnel_lio_is_degenerate_along_the_axis(tunnel):
-    # the corridor gives the LiDAR nothing along x: LIO drifts by metres over 20 s (~15 m of path)
+    # the corridor gives the LiDAR (almost) nothing along x. On the 0.5 m map LIO drifts by metres
+    # over 20 s (1.2 m ATE); on the 0.25 m map that map.resolution auto picks for these dense scans it
+    # drifts far less (0.16 m), so the premise is checked where it lives: the LiDAR information
+    # has one unobserved direction, along the corridor axis, on (almost) every scan
     lio = tunnel["lio"]
     assert lio["acc"]["matched"] >= 100
-    assert lio["acc"]["ate_rmse_m"] > 1.0
+    scans = [h for h in lio["health"] if h["kind"] == "lidar"]
+    flagged = [h for h in scans if h["degenerate_dirs"] == "1"]
+    assert len(flagged) >= 0.9 * len(scans) > 100
+    axis_x = np.array([abs(float(h["degenerate_axis_0"])) for h in flagged])
+    assert np.median(axis_x) > 0.99          # the unobserved direction is the corridor's x axis
     assert not _diverged(lio)  # drift, not a numerical failure
 
 
@@ -96,7 +103,7 @@ def test_tunnel_livo_holds_the_axis(tunnel):
     assert livo["counts"]["frames"] > 2 * lio["counts"]["frames"]  # camera frames were processed
     cam = [h for h in livo["health"] if h["kind"] == "camera"]
     assert sum(float(h["depth_prior"] or 0) for h in cam) > 100  # landmarks on the LiDAR depth
-    assert livo["acc"]["ate_rmse_m"] < 0.30  # measured 0.136 m (LIO 17.3 m) on seed 1, 20 s
+    assert livo["acc"]["ate_rmse_m"] < 0.30  # measured 0.015 m (LIO 0.165 m) on seed 1, 20 s
     assert livo["acc"]["ate_rmse_m"] < 0.2 * lio["acc"]["ate_rmse_m"]
     assert not _diverged(livo)
 
@@ -174,6 +181,37 @@ def test_lidar_depth_lookup_on_a_plane_and_at_an_edge():
     look2.prepare(R_GC, p_GC)
     edge = np.array([0.25, 0.0, 1.0])
     assert look2(p_GC, edge / np.linalg.norm(edge)) is None
+
+
+def test_lidar_depth_lookup_is_unbiased_on_a_noisy_slanted_plane():
+    """Fast: with 2 cm range noise on a plane slanted 60 deg to the view, each cell's depth is the mean
+    of its front-surface points, not their minimum (which sits in front of the surface)."""
+    from r2live_ti.estimator.vio import LidarDepthLookup
+
+    rng = np.random.default_rng(3)
+    look = LidarDepthLookup(_camera(), keep_scans=1, cell_px=8)
+    n = np.array([np.sin(np.radians(60.0)), 0.0, -np.cos(np.radians(60.0))])   # plane normal (camera frame)
+    d0 = 5.0                                                                   # n . x = -d0 * n_z ... at z = 5 m on axis
+    dirs = np.column_stack([rng.uniform(-0.6, 0.6, 200000), rng.uniform(-0.5, 0.5, 200000), np.ones(200000)])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    t = (n @ np.array([0.0, 0.0, d0])) / (dirs @ n)                          # ray-plane range
+    keep = (t > 0.5) & (t < 30.0)
+    ranges = t[keep] + rng.normal(0.0, 0.02, keep.sum())                      # 2 cm range noise
+    look.add_points(dirs[keep] * ranges[:, None])
+    look.prepare(np.eye(3), np.zeros(3))
+    errs, errs_min = [], []
+    for u in dirs[:2000][keep[:2000]]:
+        got = look(np.zeros(3), u)
+        if got is None:
+            continue
+        true = (n @ np.array([0.0, 0.0, d0])) / (u @ n)
+        errs.append(got - true)
+        px = look.camera.project(u[None] / u[2])
+        c = (int(px[0, 1]) // look.cell_px) * look._ncols + int(px[0, 0]) // look.cell_px
+        errs_min.append(look._zmin[c] / u[2] - true)
+    assert len(errs) > 1000
+    assert abs(np.median(errs)) < 0.01                 # the near-band mean sits on the surface
+    assert np.median(errs_min) < -0.02                 # the nearest point alone is in front of it
 
 
 def test_lidar_depth_lookup_frustum_cull_keeps_every_visible_point():

@@ -118,6 +118,42 @@ def test_camera_update_pulls_a_perturbed_pose_back(recording, run):
     assert vfe.health["nis_dof"] == res.nis_dof > 0 and np.isfinite(vfe.health["nis"])
 
 
+def test_camera_update_holds_the_extrinsic_unless_landmarks_are_anchored(recording, run):
+    """Landmarks fixed in G were positioned with the current extrinsic, so by default the camera
+    update leaves R_IC / p_IC alone (camera.extrinsic_from_fixed_landmarks opts back in); with
+    camera.anchor_landmarks (the calibration mode) the extrinsic is estimated."""
+    from r2live_ti.config import replace
+    from r2live_ti.estimator.models.camera_reproj import FULL_COLS, POSE_COLS
+
+    vfe = run["vfe"]
+    truth, tf = recording["navs"][-1], run["tfs"][-1]
+    err = np.zeros(DIM)
+    err[0:6] = [0.004, -0.003, 0.005, 0.05, -0.04, 0.03]
+    x0 = truth.boxplus(err)
+    P = initial_covariance(0.1, 0.01, 0.1, 1e-3, 0.05, 0.01, 0.01)
+    cfg0, out = vfe.cfg, {}
+    try:
+        for name, cam in (("default", {}), ("opt_in", {"extrinsic_from_fixed_landmarks": True}),
+                          ("anchored", {"anchor_landmarks": True})):
+            vfe.cfg = replace(cfg0, camera=cam)
+            models = vfe.models(tf, x0, P)
+            fs = FilterState(x0, P)
+            res = iterated_update(fs, models, max_iterations=5, eps=1e-5)
+            assert res.updated, name
+            ext = fs.nav.boxminus(x0)[6:12]
+            out[name] = (models[0].cols.tolist(), float(np.abs(ext).max()), vfe.updates_extrinsic)
+    finally:
+        vfe.cfg = cfg0
+    assert out["default"][0] == POSE_COLS.tolist() and out["default"][1] < 1e-12 and not out["default"][2]
+    assert out["opt_in"][0] == FULL_COLS.tolist() and out["opt_in"][1] > 1e-5 and out["opt_in"][2]
+    assert out["anchored"][0] == FULL_COLS.tolist() and out["anchored"][2]
+    vfe.cfg = replace(cfg0, filter={"estimate_extrinsic": False}, camera={"anchor_landmarks": True})
+    try:
+        assert not vfe.updates_extrinsic                     # filter.estimate_extrinsic off wins
+    finally:
+        vfe.cfg = cfg0
+
+
 def test_colour_points_samples_visible_points_and_rejects_hidden_ones(recording, run):
     vfe = run["vfe"]
     frame, nav = recording["frames"][-1], recording["navs"][-1]
