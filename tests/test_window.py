@@ -10,6 +10,7 @@ import pytest
 from r2live_ti.errors import EstimatorError
 from r2live_ti.estimator import window_solver as ws
 from r2live_ti.estimator.window import KeyframeInput, SlidingWindow
+from r2live_ti.estimator.window_factors import huber_cost, huber_weights, reprojection_factor
 
 from window_synth import CAMERA, G_G, P_IC_TRUE, R_IC_TRUE, make_window, window_config
 
@@ -48,6 +49,75 @@ def test_schur_step_equals_dense_solve():
         np.testing.assert_allclose(np.r_[step[0], step[1].reshape(-1)], dx, rtol=1e-7, atol=1e-9)
         # predicted decrease of the quadratic model
         np.testing.assert_allclose(step[2], -(2 * g @ dx + dx @ H @ dx), rtol=1e-7)
+
+
+def _naive_normal_equations(x, obs, fac, idx, with_priors):
+    """Dense [H, g, cost] summed factor by factor in plain loops (the reference for the solver's
+    index structures): reprojection of the observations idx with IRLS weights; with_priors adds
+    the pose, velocity/bias and landmark priors."""
+    K, N = x.K, x.P.shape[0]
+    S = ws.KF_DIM * K + ws.G_DIM
+    D = S + 3 * N
+    H, g, cost = np.zeros((D, D)), np.zeros(D), 0.0
+    o = ws.KF_DIM * K
+    for n in idx:
+        k, l = int(obs.kf[n]), int(obs.lm[n])
+        t = reprojection_factor(x.P[l:l + 1], x.R[k:k + 1], x.p[k:k + 1], x.R_IC, x.p_IC, obs.xy[n:n + 1],
+                                obs.vel[n:n + 1], np.array([x.td_s - obs.td_used[n]]), obs.S[n:n + 1])
+        s = np.linalg.norm(t.r[0])
+        w = float(huber_weights(np.array([s]), fac.huber_k)[0])
+        cost += float(huber_cost(np.array([s]), fac.huber_k)[0])
+        J = np.zeros((2, D))
+        J[:, ws.KF_DIM * k:ws.KF_DIM * k + 6] = t.J_pose[0]
+        J[:, o:o + ws.G_DIM] = t.J_glob[0]
+        J[:, S + 3 * l:S + 3 * l + 3] = t.J_P[0]
+        H += w * J.T @ J
+        g += w * J.T @ t.r[0]
+    if with_priors:
+        for k in range(K):
+            c = ws.KF_DIM * k
+            if fac.pose_priors[k] is not None:
+                r, Jp = fac.pose_priors[k].evaluate(x.R[k], x.p[k])
+                H[c:c + 6, c:c + 6] += Jp.T @ Jp
+                g[c:c + 6] += Jp.T @ r
+                cost += float(r @ r)
+            if fac.vb_priors[k] is not None:
+                r, Jv = fac.vb_priors[k].evaluate([x.v[k], x.bg[k], x.ba[k]])
+                H[c + 6:c + 15, c + 6:c + 15] += Jv.T @ Jv
+                g[c + 6:c + 15] += Jv.T @ r
+                cost += float(r @ r)
+        for l in range(N):
+            L = fac.L_P[l]
+            r = L @ (x.P[l] - fac.P0[l])
+            H[S + 3 * l:S + 3 * l + 3, S + 3 * l:S + 3 * l + 3] += L.T @ L
+            g[S + 3 * l:S + 3 * l + 3] += L.T @ r
+            cost += float(r @ r)
+    return H, g, cost
+
+
+@pytest.mark.parametrize("subset", [False, True])
+def test_assembly_matches_factor_by_factor_sums(subset):
+    """The vectorised assembly (per-solve index structures, compact B, batched priors) equals the
+    plain factor-by-factor sum, Huber weights active; also for an unsorted subset of observations."""
+    sw, cfg = _small(seed=4, K=5, n=30, td_true=0.01, outlier_fraction=0.05)
+    lm_ids, x, obs, fac, act = _window(sw, cfg).problem()
+    if subset:
+        idx = np.random.default_rng(0).permutation(np.flatnonzero(obs.active))[: len(obs) // 2]
+        sel = ws.Selection(obs=idx, kf_priors=(), imu_edges=(), lm_priors=np.zeros(0, np.int64),
+                           globals_prior=False, marginal=False)
+    else:
+        idx = np.flatnonzero(obs.active)
+        sel = ws.Selection(imu_edges=(), globals_prior=False, marginal=False)
+    sysm = ws.assemble(x, obs, fac, sel)
+    assert np.any(sysm.weights < 1.0)
+    H, g = ws.dense_normal_equations(sysm)
+    H0, g0, c0 = _naive_normal_equations(x, obs, fac, idx, with_priors=not subset)
+    scale = np.abs(H0).max()
+    np.testing.assert_allclose(H, H0, rtol=1e-10, atol=1e-12 * scale)
+    np.testing.assert_allclose(g, g0, rtol=1e-10, atol=1e-12 * np.abs(g0).max())
+    assert sysm.cost == pytest.approx(c0, rel=1e-12)
+    rows = np.flatnonzero(np.any(sysm.B != 0.0, axis=(1, 2)))
+    assert set(rows) <= set(ws._b_rows(sysm.S))                 # the compact B holds every non-zero row
 
 
 def test_schur_step_with_fixed_variables_matches_dense_subsystem():

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from r2live_ti.estimator.window_factors import (ImuEdges, LinearPrior, PosePrior, huber_cost, huber_weights,
-                                                imu_edges_linearize, inv3_batch, reprojection_factor)
+                                                imu_edges_linearize, inv3_batch, reprojection_factor,
+                                                reprojection_sorted)
 from r2live_ti.geometry.numdiff import numerical_jacobian
 from r2live_ti.geometry.so3 import exp_so3
 
@@ -45,6 +46,30 @@ def test_reprojection_jacobians_match_central_differences():
         np.testing.assert_allclose(t.J_glob[i, :, 0:6], J[:, 6:12], rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(t.J_glob[i, :, 6], J[:, 12], rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(t.J_P[i], J[:, 13:16], rtol=1e-6, atol=1e-6)
+
+
+def test_sorted_reprojection_matches_the_per_observation_factor():
+    """The solver's fast path (observations grouped by keyframe, one GEMM per keyframe) gives the
+    per-observation factor's residuals and Jacobians (an empty keyframe included)."""
+    rng = np.random.default_rng(7)
+    counts = np.array([3, 0, 5, 1, 4])
+    kf = np.repeat(np.arange(counts.size), counts)
+    P_G, R_all, p_all, R_IC, p_IC, xy, vel, dtd, S = _random_obs(rng, kf.size)
+    R_GI = exp_so3(rng.normal(0, 0.5, (counts.size, 3)))
+    p_GI = rng.normal(0, 1.0, (counts.size, 3))
+    P_G = np.einsum("nij,nj->ni", R_GI[kf], np.einsum("nji,nj->ni", R_all, P_G - p_all)) + p_GI[kf]
+    t = reprojection_factor(P_G, R_GI[kf], p_GI[kf], R_IC, p_IC, xy, vel, dtd, S)
+    bounds = np.r_[0, np.cumsum(counts)]
+    out = np.full((kf.size, 2, 17), np.nan)
+    r, depth, J = reprojection_sorted(P_G, R_GI, p_GI, bounds, R_IC, p_IC, xy, vel, dtd, S, out=out)
+    assert J is out and np.all(np.isnan(out[:, :, 16]))          # only the first 16 columns written
+    np.testing.assert_allclose(r, t.r, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(depth, t.depth, rtol=1e-12)
+    scale = np.abs(J[:, :, :16]).max()
+    for cols, ref in ((slice(0, 6), t.J_pose), (slice(6, 13), t.J_glob), (slice(13, 16), t.J_P)):
+        np.testing.assert_allclose(J[:, :, cols], ref, rtol=1e-12, atol=1e-13 * scale)
+    r2, d2, none = reprojection_sorted(P_G, R_GI, p_GI, bounds, R_IC, p_IC, xy, vel, dtd, S, jacobians=False)
+    assert none is None and np.array_equal(r2, r) and np.array_equal(d2, depth)
 
 
 def test_reprojection_residual_is_whitened_normalised_error():

@@ -164,6 +164,163 @@ def test_runner_counts_numerical_failures_and_reraises_bugs():
         r.poll()
 
 
+class PicklableWindow:
+    """A FakeWindow that can go to the worker process (no locks); its result reports the keyframes
+    it was given, the process and that process's CPU scheduling, so the tests can see where it ran."""
+
+    def __init__(self, delay_s=0.0, fail=None, crash_in_child=False):
+        import os
+
+        self.added, self.solves, self.delay_s, self.fail = [], 0, delay_s, fail
+        self.parent_pid, self.crash_in_child = os.getpid(), crash_in_child
+
+    def add_keyframe(self, kf, landmarks):
+        self.added.append(kf.frame_index)
+
+    def solve(self):
+        import os
+
+        if self.crash_in_child and os.getpid() != self.parent_pid:
+            os._exit(3)                                 # a hard crash (no exception, no reply)
+        time.sleep(self.delay_s)
+        if self.fail is not None:
+            raise self.fail
+        self.solves += 1
+        kfs = [SimpleNamespace(R_GI=np.eye(3), p_GI=np.array([float(i), 0, 0])) for i in self.added[-3:]]
+        return SimpleNamespace(keyframes=kfs, added=list(self.added), pid=os.getpid(),
+                               policy=os.sched_getscheduler(0) if hasattr(os, "sched_getscheduler") else None,
+                               nice=os.nice(0))
+
+
+def _kfp(i):
+    return SimpleNamespace(frame_index=i, ids=np.array([i, i + 1], np.int64))
+
+
+def _wait_result(r, timeout_s=60.0):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        got = r.poll()
+        if got is not None:
+            return got
+        time.sleep(0.01)
+    raise AssertionError("no result from the worker")
+
+
+def _gone(pid) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_process_runner_gives_the_synchronous_results_and_leaves_no_process():
+    """The same keyframes solved in the worker process (one at a time) give bit-identical results
+    to the synchronous runner; the worker runs at the lowest priority and is gone after close()."""
+    import os
+
+    from r2live_ti.estimator.window import SlidingWindow
+    from window_synth import CAMERA, G_G, P_IC_TRUE, R_IC_TRUE, make_window, window_config
+
+    cfg = window_config(pixel_noise_px=0.5, keyframes=4)
+    sw = make_window(seed=5, K=6, n_landmarks=25, config=cfg, pose_std=(0.002, 0.01), lm_std_m=0.3)
+    out = {}
+    for mode in ("sync", "process"):
+        with WindowRunner(SlidingWindow(cfg, CAMERA, R_IC_TRUE, P_IC_TRUE, sw.td_used, G_G),
+                          threaded=mode == "process", worker="process") as r:
+            out[mode] = []
+            for kf in sw.inputs:
+                r.submit(kf, sw.landmarks)
+                out[mode].append(r.poll() if mode == "sync" else _wait_result(r))
+            pid = r.worker_pid
+        assert r.stats.solves == len(sw.inputs) and r.stats.crashed == 0
+    assert pid is not None and pid != os.getpid() and _gone(pid)
+    for (a, fa), (b, fb) in zip(out["sync"], out["process"]):
+        assert fa == fb and a.td_s == b.td_s and np.array_equal(a.P_G, b.P_G) and np.array_equal(a.cov_G, b.cov_G)
+        assert all(np.array_equal(x.p_GI, y.p_GI) for x, y in zip(a.keyframes, b.keyframes))
+
+
+def test_process_runner_merges_pending_keyframes_runs_idle_and_drains():
+    import os
+
+    r = WindowRunner(PicklableWindow(delay_s=0.5), threaded=True, worker="process")
+    r.submit(_kfp(0), {})
+    res, frames = _wait_result(r)                       # the worker is up (first solve done)
+    assert res.pid != os.getpid() and res.added == [0]
+    if hasattr(os, "SCHED_IDLE"):
+        assert res.policy == os.SCHED_IDLE or res.nice == 19
+    r.submit(_kfp(1), {})
+    time.sleep(0.2)                                     # the worker is inside solve(1)
+    for i in range(2, 6):
+        r.submit(_kfp(i), {})                           # one pending job: 2..5 merged into it
+    r.close(drain=True)
+    res, frames = r.poll()
+    assert res.added == [0, 1, 2, 3, 4, 5]              # no keyframe lost, added in order
+    assert r.stats.solves == 3 and r.stats.merged == 3 and r.stats.submitted == 6
+    assert frames == [3, 4, 5] and len(r.solve_cpu_ms) == 3
+    assert r.worker_pid is None and _gone(res.pid)
+
+
+def test_process_runner_counts_numerical_failures_and_reraises_bugs():
+    with WindowRunner(PicklableWindow(fail=EstimatorError("singular")), threaded=True, worker="process") as r:
+        r.submit(_kfp(0), {})
+    assert r.stats.failed == 1 and r.stats.solves == 0 and r.poll() is None
+    with WindowRunner(PicklableWindow(fail=TypeError("bug")), threaded=True, worker="process") as r:
+        r.submit(_kfp(0), {})
+    with pytest.raises(TypeError, match="bug"):
+        r.poll()
+
+
+def test_process_worker_crash_falls_back_to_a_thread_or_raises():
+    from r2live_ti.estimator.window_worker import WindowWorkerError
+
+    r = WindowRunner(PicklableWindow(crash_in_child=True), threaded=True, worker="process")
+    r.submit(_kfp(0), {})
+    res, frames = _wait_result(r)                       # the job re-ran on the fallback thread
+    import os
+
+    assert r.stats.crashed == 1 and r.mode == "thread" and res.pid == os.getpid() and r.worker_pid is None
+    r.submit(_kfp(1), {})
+    r.close()
+    res, frames = r.poll()
+    assert res.added == [0, 1] and r.stats.solves == 2
+    r = WindowRunner(PicklableWindow(crash_in_child=True), threaded=True, worker="process", on_crash="raise")
+    r.submit(_kfp(0), {})
+    t_end = time.monotonic() + 60.0
+    with pytest.raises(WindowWorkerError, match="died"):
+        while time.monotonic() < t_end:
+            r.poll()
+            time.sleep(0.01)
+    r.close()
+    assert r.stats.crashed == 1
+
+
+def test_process_runner_close_without_drain_stops_a_running_solve():
+    r = WindowRunner(PicklableWindow(delay_s=30.0), threaded=True, worker="process")
+    r.submit(_kfp(0), {})
+    t_end = time.monotonic() + 60.0
+    while r.worker_pid is None and time.monotonic() < t_end:
+        time.sleep(0.01)
+    pid = r.worker_pid
+    time.sleep(0.3)                                     # the job is in flight (or the worker still starting)
+    t0 = time.monotonic()
+    r.close(drain=False)
+    assert time.monotonic() - t0 < 10.0                 # did not wait for the 30 s solve
+    assert r.poll() is None and r.stats.crashed == 0 and r.stats.solves == 0
+    assert pid is not None and _gone(pid)
+
+
+def test_runner_rejects_an_unknown_worker():
+    from r2live_ti.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="window.worker"):
+        WindowRunner(FakeWindow(), threaded=True, worker="fiber")
+    with pytest.raises(ConfigError, match="priority"):
+        WindowRunner(FakeWindow(), threaded=True, worker="process", priority="realtime")
+
+
 # ---- applying results ------------------------------------------------------------------------------
 
 def _integration(cfg=None, td0=0.0):
@@ -276,14 +433,15 @@ def td_recording(tmp_path_factory, ti_cpu):
     return path
 
 
-def _run_estimator(path, *, threaded=False, td0=0.0, window=True, hook=None):
+def _run_estimator(path, *, threaded=False, td0=0.0, window=True, hook=None, worker="process"):
     from r2live_ti.estimator import Estimator
     from r2live_ti.io.sources import open_source
     from r2live_ti.map import VoxelMap
     from r2live_ti.pipeline import resolve_calibration
 
     cfg = Config()
-    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, enabled=window, threaded=threaded))
+    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, enabled=window, threaded=threaded,
+                                                              worker=worker))
     src = open_source(path)
     cal = resolve_calibration(src.calibration(), cfg)
     assert np.isclose(cal["camera_time_offset_s"], TRUE_TD_S)
@@ -322,7 +480,13 @@ def test_synchronous_window_is_deterministic_and_recovers_td(td_recording):
 
 
 @pytest.mark.slow
-def test_threaded_window_applies_results_consistently(td_recording):
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_threaded_window_applies_results_consistently(td_recording, worker, monkeypatch):
+    """Results of the worker (thread, or process) are applied whole at the start of a camera
+    update. The process runs at normal priority here: at its default SCHED_IDLE it gets no CPU
+    while the batch-fed filter (and anything else on a shared machine) keeps the cores busy, and
+    this test is about applying results, not about scheduling (test_process_runner_merges_...)."""
+    monkeypatch.setattr(WindowRunner, "default_priority", "normal")
     checks = {"applied": 0, "moved": 0, "bad": []}
 
     def hook(est):
@@ -363,9 +527,10 @@ def test_threaded_window_applies_results_consistently(td_recording):
             return out
         h._window_start = wrapped
 
-    est, poses = _run_estimator(td_recording, threaded=True, td0=TRUE_TD_S, hook=hook)
+    est, poses = _run_estimator(td_recording, threaded=True, td0=TRUE_TD_S, hook=hook, worker=worker)
     w = est._camera.window
     assert w.runner.threaded and w.runner._thread is None            # worker stopped in finish()
+    assert w.runner.mode == worker and w.stats.crashed == 0 and w.runner.worker_pid is None
     assert w.stats.solves >= 5 and checks["applied"] >= 5, (w.stats, checks["applied"])
     assert checks["bad"] == [] and checks["moved"] > 0
     assert abs(est._camera.time_offset_s - TRUE_TD_S) < 5e-3         # started at the truth, stays near it
@@ -395,3 +560,64 @@ def test_report_carries_the_final_calibration(td_recording, tmp_path):
     assert rep_w["window"]["solves"] >= 1 and rep_w["window"]["threaded"] is False
     assert rep_w["calibration"]["camera_time_offset_s"] != 0.0       # moved from the overridden start
     assert np.asarray(rep_w["calibration"]["R_IC"]).shape == (3, 3) and res_w.report["calibration"] == rep_w["calibration"]
+
+
+def test_lidar_pose_cov_scale_inflates_the_pose_prior():
+    """window.lidar_pose_cov_scale s multiplies the filter's pose covariance: the prior's square-root
+    information is 1/sqrt(s) of the unscaled one, keyframe by keyframe."""
+    from r2live_ti.estimator.window import SlidingWindow
+    from window_synth import CAMERA, G_G, P_IC_TRUE, R_IC_TRUE, make_window, window_config
+
+    Ls = {}
+    for s in (1.0, 16.0):
+        cfg = window_config(keyframes=3, lidar_pose_cov_scale=s)
+        sw = make_window(seed=2, K=3, n_landmarks=20, config=cfg)
+        w = SlidingWindow(cfg, CAMERA, R_IC_TRUE, P_IC_TRUE, sw.td_used, G_G)
+        for kf in sw.inputs:
+            w.add_keyframe(kf, sw.landmarks)
+        Ls[s] = [k.pose_prior.L for k in w._kfs]
+    assert len(Ls[1.0]) == 3
+    for L1, L16 in zip(Ls[1.0], Ls[16.0]):
+        np.testing.assert_allclose(L16.T @ L16, (L1.T @ L1) / 16.0, rtol=1e-9, atol=0)
+
+
+def test_lidar_placed_landmarks_are_written_back_only_with_refine_lidar_landmarks():
+    fs = FilterState(NavState.identity(1.0), initial_covariance(0.1, 0.1, 0.1, 0.01, 0.01, 0.01, 0.01))
+    for refine, expect in ((False, np.zeros(3)), (True, np.array([1.0, 2, 3]))):
+        win = _integration(_cfg_window(refine_lidar_landmarks=refine))
+        assert WindowIntegration.keep_lidar_landmarks is None          # the config decides
+        fe, _ = _frontend()
+        fe.landmarks.landmarks[1].status = "depth_prior"               # LiDAR-placed, in the result
+        win.runner.submit(_kf(0), {})
+        win.apply(fs, fe)
+        np.testing.assert_array_equal(fe.landmarks.landmarks[1].P_G, expect)
+
+
+def test_echoed_window_estimate_keeps_the_entry_landmark_prior():
+    """window.keep_entry_landmark_prior: the window's own estimate handed back by the front end
+    (what WindowIntegration wrote) leaves the landmark's prior as it entered; a different position
+    (the front end re-triangulated) still refreshes it; off, the echo replaces the prior."""
+    from r2live_ti.estimator.window import SlidingWindow
+    from window_synth import CAMERA, G_G, P_IC_TRUE, R_IC_TRUE, make_window, window_config
+
+    for keep in (True, False):
+        cfg = window_config(keyframes=3, keep_entry_landmark_prior=keep)
+        sw = make_window(seed=4, K=4, n_landmarks=20, config=cfg, lm_std_m=0.3)
+        w = SlidingWindow(cfg, CAMERA, R_IC_TRUE, P_IC_TRUE, sw.td_used, G_G)
+        for kf in sw.inputs[:3]:
+            w.add_keyframe(kf, sw.landmarks)
+        res = w.solve()
+        i0, i1 = int(res.ids[0]), int(res.ids[1])
+        entry = {i: (w._lms[i].P0.copy(), w._lms[i].info.copy()) for i in (i0, i1)}
+        echo = dict(sw.landmarks)
+        echo[i0] = (res.P_G[0].copy(), 1e-6 * np.eye(3), False)             # the window's estimate, tight
+        echo[i1] = (res.P_G[1] + 0.05, 1e-6 * np.eye(3), False)             # re-placed by the front end
+        w.add_keyframe(sw.inputs[3], echo)
+        assert not np.allclose(res.P_G[0], entry[i0][0])                     # the solve moved it
+        if keep:
+            np.testing.assert_array_equal(w._lms[i0].P0, entry[i0][0])
+            np.testing.assert_array_equal(w._lms[i0].info, entry[i0][1])
+        else:
+            np.testing.assert_array_equal(w._lms[i0].P0, res.P_G[0])
+        np.testing.assert_allclose(w._lms[i1].P0, res.P_G[1] + 0.05)        # refreshed either way
+        np.testing.assert_allclose(w._lms[i1].info, 1e6 * np.eye(3), rtol=1e-9)

@@ -8,9 +8,9 @@ Variables: the last K keyframes' states [R_GI, p_GI, v_G, b_g, b_a] (15 each), t
   camera time offset t_d entering through the feature velocity (VINS-Mono's model: the feature at
   the keyframe-state time is xy + vel (t_d - t_d_used));
 - IMU preintegration between consecutive keyframes (estimator.preintegration, W1);
-- the LiDAR-inertial filter's pose at each keyframe: a prior with its 6x6 covariance (soft), or
-  the pose held fixed as in the paper ("the LiDAR poses in the pose graph are fixed";
-  window.fix_lidar_poses);
+- the LiDAR-inertial filter's pose at each keyframe: a prior with its 6x6 covariance (soft; times
+  window.lidar_pose_cov_scale, since the filter is over-confident), or the pose held fixed as in
+  the paper ("the LiDAR poses in the pose graph are fixed"; window.fix_lidar_poses);
 - priors on the globals (extrinsic: the given covariance or filter.init_ext_*_std; t_d:
   window.time_offset_prior_std_s), on velocity/biases of a keyframe that has no incoming IMU
   factor, and the front end's landmark prior (P_G, cov_G): full weight for landmarks with fewer
@@ -205,7 +205,8 @@ class SlidingWindow:
         ok = np.isfinite(xy).all(axis=1) & np.isfinite(vel).all(axis=1)
         ids, xy, vel = ids[ok], xy[ok], vel[ok]
         st = kf.state
-        L_pose = sqrt_information(np.asarray(kf.cov_pose, np.float64).reshape(6, 6), f"keyframe {kf.frame_index} cov_pose")
+        cov_pose = np.asarray(kf.cov_pose, np.float64).reshape(6, 6) * float(self.cfg.lidar_pose_cov_scale)
+        L_pose = sqrt_information(cov_pose, f"keyframe {kf.frame_index} cov_pose")
         pose_prior = PosePrior(np.asarray(st.R_GI, np.float64), np.asarray(st.p_GI, np.float64), L_pose)
         imu = vb = None
         usable = kf.preint is not None and float(kf.preint.dt_s) > 0.0 and int(getattr(kf.preint, "n_samples", 1)) > 0
@@ -227,7 +228,11 @@ class SlidingWindow:
     def _merge_landmarks(self, landmarks: dict) -> None:
         """New landmarks observed in the window get (P_G, cov_G) as initial value and prior;
         known ones get their prior refreshed (the window's own estimate stays the linearisation
-        point). Entries of landmarks not observed by any window keyframe are ignored."""
+        point), except, with window.keep_entry_landmark_prior, when the front end's position is the
+        window's current estimate itself (written back by WindowIntegration): then the prior the
+        landmark entered with stays, so the window's observations are not counted again (exact
+        equality: in the threaded mode an older echoed estimate still refreshes the prior).
+        Entries of landmarks not observed by any window keyframe are ignored."""
         ids = [int(i) for i in self._observed_ids() if int(i) in landmarks]
         if not ids:
             return
@@ -239,6 +244,8 @@ class SlidingWindow:
                 continue
             full = bool(e[2]) if len(e) > 2 else False
             lm = self._lms.get(i)
+            if lm is not None and self.cfg.keep_entry_landmark_prior and np.array_equal(Pi, lm.P):
+                continue                  # the window's own estimate echoed back: keep the entry prior
             if lm is not None:
                 lm.P0, lm.info, lm.full_prior = Pi.copy(), Ii, full
             else:

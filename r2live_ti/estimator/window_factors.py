@@ -45,7 +45,7 @@ from ..geometry.so3 import exp_so3, jr, jr_inv, log_so3, skew
 
 __all__ = ["reprojection_factor", "huber_weights", "huber_cost", "sqrt_information",
            "PosePrior", "LinearPrior", "inv3_batch", "ReprojectionTerms", "ImuEdges",
-           "imu_edges_linearize"]
+           "imu_edges_linearize", "reprojection_sorted"]
 
 _MIN_Z = 1e-9
 
@@ -118,6 +118,64 @@ def reprojection_factor(P_G, R_GI, p_GI, R_IC, p_IC, xy, vel, dtd_s, S, jacobian
     J_glob[:, :, 3:6] = -SJ_CI                                       # dp_IC
     J_glob[:, :, 6] = -np.matmul(S, vel[:, :, None])[:, :, 0]        # dt_d through the feature velocity
     return ReprojectionTerms(r, z, J_pose, J_glob, J_P)
+
+
+def _cross_rows_into(out: np.ndarray, a: np.ndarray, p: np.ndarray) -> None:
+    """out (n, 2, 3) = rows of a (n, 2, 3) crossed with p (n, 3) (as `_cross_rows`, no stacking)."""
+    a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
+    p0, p1, p2 = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+    out[:, :, 0] = a1 * p2 - a2 * p1
+    out[:, :, 1] = a2 * p0 - a0 * p2
+    out[:, :, 2] = a0 * p1 - a1 * p0
+
+
+def _apply2(S: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """S (n, 2, 2) times v (n, 2), row by row."""
+    return S[:, :, 0] * v[:, 0:1] + S[:, :, 1] * v[:, 1:2]
+
+
+def reprojection_sorted(P_G, R_GI, p_GI, bounds, R_IC, p_IC, xy, vel, dtd_s, S, jacobians: bool = True,
+                        out: np.ndarray | None = None):
+    """`reprojection_factor` for observations sorted by keyframe (the solver's fast path; same
+    maths, parity-tested): R_GI (K, 3, 3), p_GI (K, 3) the keyframes, bounds (K + 1,) the
+    observation range [bounds[k], bounds[k+1]) of keyframe k; the other arguments per
+    observation as in `reprojection_factor`. The per-keyframe rotations are applied by one
+    GEMM per keyframe instead of n batched 3x3 products.
+
+    Returns (r (n, 2), depth (n,), J (n, 2, 16) or None) with J's columns [dr_GI, dp_GI (6) |
+    dr_IC, dp_IC, dt_d (7) | P_G (3)] (the J_pose | J_glob | J_P of `ReprojectionTerms`).
+    `out` (n, 2, >= 16): written in place (its first 16 columns) and returned as J."""
+    n, K = P_G.shape[0], R_GI.shape[0]
+    p_I = np.empty((n, 3))
+    for k in range(K):
+        a, b = bounds[k], bounds[k + 1]
+        if b > a:
+            np.matmul(P_G[a:b] - p_GI[k], R_GI[k], out=p_I[a:b])       # R_GI^T (P_G - p_GI)
+    p_C = (p_I - p_IC) @ R_IC                                        # R_IC^T (p_I - p_IC)
+    z = p_C[:, 2]
+    zs = np.where(np.abs(z) > _MIN_Z, z, _MIN_Z)
+    iz = 1.0 / zs
+    proj = p_C[:, :2] * iz[:, None]
+    e = proj - (xy + vel * dtd_s[:, None])                           # cf. eq. (16), normalised plane
+    r = _apply2(S, e)
+    if not jacobians:
+        return r, z, None
+    SJ = np.empty((n, 2, 3))                                         # S J_n
+    SJ[:, :, 0:2] = S * iz[:, None, None]
+    SJ[:, :, 2] = -_apply2(S, proj) * iz[:, None]
+    SJ_CI = (SJ.reshape(-1, 3) @ R_IC.T).reshape(n, 2, 3)          # S J_n R_IC^T
+    J = np.empty((n, 2, 16)) if out is None else out
+    JP = J[:, :, 13:16]
+    for k in range(K):
+        a, b = bounds[k], bounds[k + 1]
+        if b > a:                                                    # eq. (18) on the normalised plane
+            JP[a:b] = (SJ_CI[a:b].reshape(-1, 3) @ R_GI[k].T).reshape(b - a, 2, 3)
+    _cross_rows_into(J[:, :, 0:3], SJ_CI, p_I)                      # eq. (17), dr_GI
+    np.negative(JP, out=J[:, :, 3:6])                                # dp_GI
+    _cross_rows_into(J[:, :, 6:9], SJ, p_C)                          # dr_IC
+    np.negative(SJ_CI, out=J[:, :, 9:12])                            # dp_IC
+    J[:, :, 12] = -_apply2(S, vel)                                   # dt_d through the feature velocity
+    return r, z, J
 
 
 def imu_edges_linearize(E: "ImuEdges", Ri, pi, vi, bgi, bai, Rj, pj, vj, bgj, baj, g_G):

@@ -19,7 +19,15 @@ rho = actual / predicted (predicted = -(2 g^T dx + dx^T H dx) of the IRLS-weight
 driving lambda (Nielsen's rule). Variables that are held fixed (LiDAR poses, t_d, extrinsic when
 not estimated) are dropped from the reduced system (`active`).
 
-Accumulation of per-observation blocks uses sorted reduceat sums (deterministic, no threads).
+Accumulation of per-observation blocks: per keyframe by one GEMM over its (contiguous)
+observations, per landmark by a fixed 0/1 CSR matrix product (deterministic order, no threads).
+Speed (NumPy overhead on small matrices dominates): the index structures of the reprojection
+factors (per-keyframe observation ranges, the per-landmark summation matrix, scatter indices into
+A) are built once per solve (`_ReproPlan`) and reused by every LM iteration; rotations by one GEMM
+per keyframe; J^T J and J^T r of a keyframe by one GEMM of [J | r]; the state-landmark block B is
+kept compact (only its non-zero rows: keyframe poses and globals, `System.Bc`; `System.B` expands
+it on demand); covariances by potrf + potri. Same maths as before to round-off (1e-10 relative,
+benchmarks/bench_window.py --ref).
 """
 from __future__ import annotations
 
@@ -28,11 +36,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse
 
 from ..geometry.so3 import exp_so3, jr_inv, log_so3, normalize_rotation
 from .preintegration import KeyframeState
 from .window_factors import (ImuEdges, LinearPrior, huber_cost, huber_weights, imu_edges_linearize,
-                             inv3_batch, reprojection_factor)
+                             inv3_batch, reprojection_sorted)
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +136,7 @@ class Factors:
     huber_k: float | None
     min_depth_m: float
     _imu_cache: tuple | None = field(default=None, repr=False)
+    _cache: dict = field(default_factory=dict, init=False, repr=False)    # per-solve constants (pose priors, ...)
 
     def imu_batch(self) -> tuple:
         """(ImuEdges of the present edges, their later keyframe indices js) or (None, None)."""
@@ -155,7 +165,7 @@ class System:
 
     A: np.ndarray
     g_s: np.ndarray
-    B: np.ndarray
+    Bc: np.ndarray                    # (6 K + 7, N, 3): the rows of B that can be non-zero (_b_rows)
     C: np.ndarray
     g_l: np.ndarray
     cost: float
@@ -167,22 +177,17 @@ class System:
     def S(self) -> int:  # noqa: N802
         return int(self.A.shape[0])
 
+    @property
+    def B(self) -> np.ndarray:  # noqa: N802
+        """The dense (S, N, 3) state-landmark block (zero rows for v, b_g, b_a)."""
+        B = np.zeros((self.S,) + self.Bc.shape[1:])
+        B[_b_rows(self.S)] = self.Bc
+        return B
+
 
 # --------------------------------------------------------------------------------------------
 # Assembly
 # --------------------------------------------------------------------------------------------
-
-def _group_sum(keys: np.ndarray, vals: np.ndarray, n_groups: int) -> np.ndarray:
-    """Sum of vals (n, ...) per key in [0, n_groups) by a stable sort and reduceat."""
-    out = np.zeros((n_groups,) + vals.shape[1:])
-    if keys.size == 0:
-        return out
-    order = np.argsort(keys, kind="stable")
-    ks = keys[order]
-    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-    out[ks[starts]] = np.add.reduceat(vals[order], starts, axis=0)
-    return out
-
 
 def _add_block(A: np.ndarray, g: np.ndarray, cols: np.ndarray, r: np.ndarray, J: np.ndarray) -> float:
     """Dense factor: A[cols, cols] += J^T J, g[cols] += J^T r; returns |r|^2."""
@@ -191,56 +196,88 @@ def _add_block(A: np.ndarray, g: np.ndarray, cols: np.ndarray, r: np.ndarray, J:
     return float(r @ r)
 
 
-def _reprojection(x: Variables, obs: Observations, fac: Factors, idx: np.ndarray, sysm: System,
-                  trial: bool) -> None:
-    """Reprojection factors of observations `idx` (sorted by keyframe; window_factors docstring).
+@dataclass
+class _ReproPlan:
+    """Index structures of the reprojection factors of observations `idx` (sorted by keyframe),
+    fixed during a solve: gathered per-observation data, keyframe ranges, the per-landmark
+    summation matrix and the flat scatter indices into A."""
 
-    IRLS: rows scaled by sqrt(w); keyframe blocks of A by one GEMM per keyframe, B's pose rows by
-    one (13 x 3) block per observation (one observation per keyframe-landmark pair), the landmark
-    sums (B's globals rows, C, g_l) by one sorted reduction."""
-    if idx.size == 0:
+    idx: np.ndarray
+    kf: np.ndarray
+    lm: np.ndarray
+    xy: np.ndarray
+    vel: np.ndarray
+    S: np.ndarray
+    td_used: np.ndarray
+    bounds: np.ndarray                # (K + 1,) observation range of each keyframe
+    kfs: np.ndarray                   # keyframes with observations
+    lm_sum: scipy.sparse.csr_matrix   # (N, n) 0/1: per-landmark sums of per-observation rows
+    a_pose: np.ndarray                # (k, 6, 13) flat indices into A of keyframe rows x [pose, globals]
+    a_gp: np.ndarray                  # (k, 7, 6) flat indices into A of globals rows x pose
+
+
+def _repro_plan(obs: Observations, idx: np.ndarray, K: int, N: int) -> _ReproPlan:
+    idx = np.asarray(idx, np.int64)
+    kf = obs.kf[idx]
+    if kf.size > 1 and np.any(np.diff(kf) < 0):
+        order = np.argsort(kf, kind="stable")
+        idx, kf = idx[order], kf[order]
+    lm = obs.lm[idx]
+    bounds = np.searchsorted(kf, np.arange(K + 1))
+    kfs = np.flatnonzero(np.diff(bounds) > 0)
+    lm_sum = scipy.sparse.csr_matrix((np.ones(lm.size), (lm, np.arange(lm.size))), shape=(N, lm.size))
+    S_dim, o = KF_DIM * K + G_DIM, KF_DIM * K
+    rows = KF_DIM * kfs[:, None] + np.arange(6)[None, :]                           # (k, 6)
+    cols = np.concatenate([rows, np.broadcast_to(o + np.arange(G_DIM), (kfs.size, G_DIM))], axis=1)
+    a_pose = rows[:, :, None] * S_dim + cols[:, None, :]
+    a_gp = (o + np.arange(G_DIM))[None, :, None] * S_dim + rows[:, None, :]
+    return _ReproPlan(idx, kf, lm, obs.xy[idx], obs.vel[idx], obs.S[idx], obs.td_used[idx], bounds, kfs,
+                      lm_sum, a_pose, a_gp)
+
+
+def _reprojection(x: Variables, fac: Factors, plan: _ReproPlan, sysm: System, trial: bool) -> None:
+    """Reprojection factors of the plan's observations (window_factors docstring).
+
+    IRLS: rows scaled by sqrt(w); keyframe blocks of A (and g_s) by one GEMM of [J | r] per
+    keyframe, B's pose rows by one (6 x 3) block per observation (one observation per
+    keyframe-landmark pair), the landmark sums (B's globals rows, C, g_l) by one CSR product."""
+    n = plan.idx.size
+    if n == 0:
         return
-    kf, lm = obs.kf[idx], obs.lm[idx]
-    t = reprojection_factor(x.P[lm], x.R[kf], x.p[kf], x.R_IC, x.p_IC, obs.xy[idx], obs.vel[idx],
-                            x.td_s - obs.td_used[idx], obs.S[idx])
-    if trial and np.any(t.depth <= fac.min_depth_m):             # a step moved a point behind a camera
+    J = np.empty((n, 2, 17))                                       # [J (16) | r]: one GEMM gives J^T J and J^T r
+    r, depth, _ = reprojection_sorted(x.P[plan.lm], x.R, x.p, plan.bounds, x.R_IC, x.p_IC, plan.xy,
+                                      plan.vel, x.td_s - plan.td_used, plan.S, out=J)
+    if trial and np.any(depth <= fac.min_depth_m):              # a step moved a point behind a camera
         sysm.valid = False
         return
-    s = np.sqrt(np.einsum("ni,ni->n", t.r, t.r))
+    s = np.sqrt(r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1])
     w = huber_weights(s, fac.huber_k)
     sysm.cost += float(np.sum(huber_cost(s, fac.huber_k)))
-    sysm.weights, sysm.n_obs = w, int(idx.size)
-    sw = np.sqrt(w)
-    rw = t.r * sw[:, None]
-    Js = np.concatenate([t.J_pose, t.J_glob], axis=2) * sw[:, None, None]   # (n, 2, 13)
-    JP = t.J_P * sw[:, None, None]
+    sysm.weights, sysm.n_obs = w, int(n)
+    J[:, :, 16] = r
+    J *= np.sqrt(w)[:, None, None]                                  # IRLS: rows scaled by sqrt(w)
     K, N = x.K, x.P.shape[0]
     o = KF_DIM * K
-    # 1. state blocks per keyframe (contiguous slices)
-    bounds = np.searchsorted(kf, np.arange(K + 1))
-    for k in range(K):
-        a, b = bounds[k], bounds[k + 1]
-        if b <= a:
-            continue
-        Jk, rk = Js[a:b].reshape(-1, 13), rw[a:b].reshape(-1)
-        M, gk = Jk.T @ Jk, Jk.T @ rk
-        c = KF_DIM * k
-        sysm.A[c:c + 6, c:c + 6] += M[:6, :6]
-        sysm.A[c:c + 6, o:o + G_DIM] += M[:6, 6:]
-        sysm.A[o:o + G_DIM, c:c + 6] += M[6:, :6]
-        sysm.A[o:, o:] += M[6:, 6:]
-        sysm.g_s[c:c + 6] += gk[:6]
-        sysm.g_s[o:] += gk[6:]
-    # 2. state-landmark blocks and landmark blocks
-    JsT = np.transpose(Js, (0, 2, 1))
-    sl = np.matmul(JsT, JP)                                        # (n, 13, 3)
-    rows = KF_DIM * kf[:, None] + np.arange(6)[None, :]
-    sysm.B[rows, lm[:, None], :] += sl[:, :6, :]
-    JPT = np.transpose(JP, (0, 2, 1))
-    packed = np.concatenate([sl[:, 6:, :].reshape(-1, 21), np.matmul(JPT, JP).reshape(-1, 9),
-                             np.matmul(JPT, rw[:, :, None]).reshape(-1, 3)], axis=1)
-    tot = _group_sum(lm, packed, N)
-    sysm.B[o:, :, :] += np.transpose(tot[:, :21].reshape(N, G_DIM, 3), (1, 0, 2))
+    # 1. state blocks per keyframe: one (2 m x 17) GEMM each
+    M = np.empty((plan.kfs.size, 17, 17))
+    for m, k in enumerate(plan.kfs):
+        Jk = J[plan.bounds[k]:plan.bounds[k + 1]].reshape(-1, 17)
+        np.matmul(Jk.T, Jk, out=M[m])
+    Af = sysm.A.reshape(-1)
+    Af[plan.a_pose] += M[:, :6, :13]
+    Af[plan.a_gp] += M[:, 6:13, :6]
+    sysm.A[o:, o:] += M[:, 6:13, 6:13].sum(axis=0)
+    g_pose = sysm.g_s[:o].reshape(K, KF_DIM)
+    g_pose[plan.kfs, :6] += M[:, :6, 16]
+    sysm.g_s[o:] += M[:, 6:13, 16].sum(axis=0)
+    # 2. state-landmark blocks and landmark blocks from J^T J_P per observation
+    JP = J[:, :, 13:16]
+    Bp = np.zeros((K, N, 6, 3))
+    Bp[plan.kf, plan.lm] = np.einsum("nai,naj->nij", J[:, :, :6], JP, optimize=True)   # unique pairs
+    sysm.Bc[:6 * K] = np.transpose(Bp, (0, 2, 1, 3)).reshape(6 * K, N, 3)
+    packed = np.einsum("nai,naj->nij", J[:, :, 6:17], JP, optimize=True).reshape(n, 33)   # globals, C, g_l
+    tot = plan.lm_sum @ packed                                      # (N, 33), deterministic CSR order
+    sysm.Bc[6 * K:, :, :] += np.transpose(tot[:, :21].reshape(N, G_DIM, 3), (1, 0, 2))
     sysm.C += tot[:, 21:30].reshape(N, 3, 3)
     sysm.g_l += tot[:, 30:33]
 
@@ -249,10 +286,13 @@ def _pose_priors(ks: list, x: Variables, fac: Factors, sysm: System) -> None:
     """PosePrior factors of keyframes `ks`, evaluated in one batch (window_factors.PosePrior)."""
     if not ks:
         return
-    pr = [fac.pose_priors[k] for k in ks]
-    R0, p0, L = np.stack([q.R_0 for q in pr]), np.stack([q.p_0 for q in pr]), np.stack([q.L for q in pr])
-    ki = np.asarray(ks)
-    dr = log_so3(np.transpose(R0, (0, 2, 1)) @ x.R[ki])
+    key = ("pose_priors", tuple(ks))
+    if key not in fac._cache:                                      # stacked once per solve
+        pr = [fac.pose_priors[k] for k in ks]
+        fac._cache[key] = (np.transpose(np.stack([q.R_0 for q in pr]), (0, 2, 1)), np.stack([q.p_0 for q in pr]),
+                           np.stack([q.L for q in pr]), np.asarray(ks), KF_DIM * np.asarray(ks))
+    R0T, p0, L, ki, cs = fac._cache[key]
+    dr = log_so3(R0T @ x.R[ki])
     d = np.concatenate([dr, x.p[ki] - p0], axis=1)
     r = np.einsum("mij,mj->mi", L, d)
     J = L.copy()
@@ -260,10 +300,9 @@ def _pose_priors(ks: list, x: Variables, fac: Factors, sysm: System) -> None:
     JT = np.transpose(J, (0, 2, 1))
     H, g = JT @ J, np.einsum("mij,mj->mi", JT, r)
     sysm.cost += float(np.sum(r * r))
-    for m, k in enumerate(ks):
-        c = KF_DIM * k
-        sysm.A[c:c + 6, c:c + 6] += H[m]
-        sysm.g_s[c:c + 6] += g[m]
+    a6 = cs[:, None] + np.arange(6)[None, :]                       # distinct keyframes: no duplicates
+    sysm.A[a6[:, :, None], a6[:, None, :]] += H
+    sysm.g_s[a6] += g
 
 
 def _priors(x: Variables, fac: Factors, sel: Selection, sysm: System) -> None:
@@ -278,10 +317,17 @@ def _priors(x: Variables, fac: Factors, sel: Selection, sysm: System) -> None:
             sysm.cost += _add_block(sysm.A, sysm.g_s, np.arange(c + 6, c + 15), r, J)
     lms = np.arange(x.P.shape[0]) if sel.lm_priors is None else sel.lm_priors
     if lms.size:
+        key = ("lm_priors", None if sel.lm_priors is None else lms.tobytes())
+        if key not in fac._cache:                                  # L_P^T L_P: constant during a solve
+            fac._cache[key] = np.einsum("nki,nkj->nij", fac.L_P[lms], fac.L_P[lms])
         rP = np.einsum("nij,nj->ni", fac.L_P[lms], x.P[lms] - fac.P0[lms])
         sysm.cost += float(np.sum(rP * rP))
-        sysm.C[lms] += np.einsum("nki,nkj->nij", fac.L_P[lms], fac.L_P[lms])
-        sysm.g_l[lms] += np.einsum("nki,nk->ni", fac.L_P[lms], rP)
+        if sel.lm_priors is None:
+            sysm.C += fac._cache[key]
+            sysm.g_l += np.einsum("nki,nk->ni", fac.L_P, rP)
+        else:
+            sysm.C[lms] += fac._cache[key]
+            sysm.g_l[lms] += np.einsum("nki,nk->ni", fac.L_P[lms], rP)
     o = KF_DIM * K
     gcols = np.arange(o, o + G_DIM)
     if sel.globals_prior and fac.globals_prior is not None:
@@ -318,16 +364,19 @@ def _imu(x: Variables, fac: Factors, sel: Selection, sysm: System) -> None:
 
 
 def assemble(x: Variables, obs: Observations, fac: Factors, sel: Selection | None = None,
-             trial: bool = False) -> System:
+             trial: bool = False, plan: _ReproPlan | None = None) -> System:
     """Normal equations and robust cost of the selected factors at x. With `trial`, a step that
-    puts an active observation behind its camera gives an invalid system (rejected step)."""
+    puts an active observation behind its camera gives an invalid system (rejected step).
+    `plan`: the reprojection index structures of (obs, sel) from an earlier call (LM reuses them)."""
     sel = sel or Selection()
     S, N = KF_DIM * x.K + G_DIM, x.P.shape[0]
-    sysm = System(np.zeros((S, S)), np.zeros(S), np.zeros((S, N, 3)), np.zeros((N, 3, 3)),
+    sysm = System(np.zeros((S, S)), np.zeros(S), np.zeros((6 * x.K + G_DIM, N, 3)), np.zeros((N, 3, 3)),
                   np.zeros((N, 3)), 0.0)
-    idx = np.flatnonzero(obs.active) if sel.obs is None else np.asarray(sel.obs, np.int64)
+    if plan is None:
+        idx = np.flatnonzero(obs.active) if sel.obs is None else np.asarray(sel.obs, np.int64)
+        plan = _repro_plan(obs, idx, x.K, N)
     # 1. reprojection, 2. priors, 3. IMU
-    _reprojection(x, obs, fac, idx, sysm, trial)
+    _reprojection(x, fac, plan, sysm, trial)
     if not sysm.valid:
         sysm.cost = np.inf
         return sysm
@@ -357,15 +406,24 @@ def _b_rows(S: int) -> np.ndarray:
     return np.r_[(KF_DIM * np.arange(K)[:, None] + np.arange(6)[None, :]).reshape(-1), np.arange(KF_DIM * K, S)]
 
 
-def _reduced(A, C, B, g_s, g_l):
+def _b_rows_cached(S: int) -> np.ndarray:
+    r = _B_ROWS.get(S)
+    if r is None:
+        r = _B_ROWS[S] = _b_rows(S)
+    return r
+
+
+_B_ROWS: dict = {}
+
+
+def _reduced(A, C, Bc, g_s, g_l):
     """Schur complement over the landmarks: (A - B C^-1 B^T, g_s - B C^-1 g_l, C^-1), computed
-    on the rows of B that can be non-zero."""
-    S, N = B.shape[0], B.shape[1]
+    on the rows of B that can be non-zero (the compact Bc, (R, N, 3))."""
+    R, N = Bc.shape[0], Bc.shape[1]
     Ci = inv3_batch(C) if N else C
-    rows = _b_rows(S)
-    Bn = B[rows]                                                   # (R, N, 3)
-    BCi = np.transpose(np.matmul(np.transpose(Bn, (1, 0, 2)), Ci), (1, 0, 2))   # B C^-1
-    Bf, BCf = Bn.reshape(rows.size, 3 * N), BCi.reshape(rows.size, 3 * N)
+    rows = _b_rows_cached(A.shape[0])
+    BCi = np.transpose(np.matmul(np.transpose(Bc, (1, 0, 2)), Ci), (1, 0, 2))   # B C^-1
+    Bf, BCf = Bc.reshape(R, 3 * N), BCi.reshape(R, 3 * N)
     Ar = A.copy()
     Ar[np.ix_(rows, rows)] -= BCf @ Bf.T
     gr = g_s.copy()
@@ -386,11 +444,24 @@ def _cho_solve_pd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     return scipy.linalg.cho_solve(cf, b, check_finite=False)
 
 
+def _cho_inverse_pd(M: np.ndarray) -> np.ndarray:
+    """M^-1 of a symmetric positive definite M from its Cholesky factor (LAPACK potrf + potri:
+    a quarter of the work of solving against the identity); raises LinAlgError otherwise."""
+    L, info = scipy.linalg.lapack.dpotrf(M, lower=1, clean=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"matrix not positive definite (potrf info {info})")
+    Mi, info = scipy.linalg.lapack.dpotri(L, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"matrix inverse failed (potri info {info})")
+    low = np.tril(Mi)
+    return low + np.tril(Mi, -1).T
+
+
 def solve_step(sysm: System, active: np.ndarray, lam: float):
     """LM step (dx_s (S,), dP (N, 3), predicted decrease) or None when the reduced system is not
     positive definite. `active` (S,) bool: variables that move."""
     A, C = _damped(sysm, lam)
-    Ar, gr, Ci = _reduced(A, C, sysm.B, sysm.g_s, sysm.g_l)
+    Ar, gr, Ci = _reduced(A, C, sysm.Bc, sysm.g_s, sysm.g_l)
     if not (np.all(np.isfinite(Ar)) and np.all(np.isfinite(Ci))):
         return None                                                # a singular landmark block
     act = np.flatnonzero(active)
@@ -402,11 +473,12 @@ def solve_step(sysm: System, active: np.ndarray, lam: float):
             return None
         if not np.all(np.isfinite(dxs)):
             return None
-    rhs = sysm.g_l + np.einsum("sni,s->ni", sysm.B, dxs)
+    rows = _b_rows_cached(sysm.S)
+    Bf = sysm.Bc.reshape(rows.size, -1)
+    rhs = sysm.g_l + (dxs[rows] @ Bf).reshape(-1, 3)
     dP = -np.einsum("nij,nj->ni", Ci, rhs)
     # predicted decrease of the undamped quadratic model: -(2 g^T dx + dx^T H dx)
-    BdP = np.einsum("sni,ni->s", sysm.B, dP)
-    quad = dxs @ sysm.A @ dxs + 2.0 * dxs @ BdP + np.einsum("ni,nij,nj->", dP, sysm.C, dP)
+    quad = dxs @ sysm.A @ dxs + 2.0 * dxs[rows] @ (Bf @ dP.reshape(-1)) + np.einsum("ni,nij,nj->", dP, sysm.C, dP)
     pred = -(2.0 * (sysm.g_s @ dxs + np.sum(sysm.g_l * dP)) + quad)
     return dxs, dP, float(pred)
 
@@ -426,18 +498,18 @@ def dense_normal_equations(sysm: System) -> tuple[np.ndarray, np.ndarray]:
 def covariances(sysm: System, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Marginal covariances from the undamped information: states (S, S) (zero rows for fixed
     variables) and landmarks (N, 3, 3) = C^-1 + C^-1 B^T Sigma_s B C^-1."""
-    Ar, _, Ci = _reduced(sysm.A, sysm.C, sysm.B, sysm.g_s, sysm.g_l)
+    Ar, _, Ci = _reduced(sysm.A, sysm.C, sysm.Bc, sysm.g_s, sysm.g_l)
     act = np.flatnonzero(active)
     cov_s = np.zeros((sysm.S, sysm.S))
     if act.size:
         M = Ar[np.ix_(act, act)]
         try:
-            cov_s[np.ix_(act, act)] = _cho_solve_pd(M, np.eye(act.size))
+            cov_s[np.ix_(act, act)] = _cho_inverse_pd(M)
         except np.linalg.LinAlgError:
             cov_s[np.ix_(act, act)] = np.linalg.pinv(M)
-    rows = _b_rows(sysm.S)
+    rows = _b_rows_cached(sysm.S)
     N = sysm.C.shape[0]
-    BCi = np.transpose(np.matmul(np.transpose(sysm.B[rows], (1, 0, 2)), Ci), (1, 0, 2))   # (R, N, 3)
+    BCi = np.transpose(np.matmul(np.transpose(sysm.Bc, (1, 0, 2)), Ci), (1, 0, 2))   # (R, N, 3)
     T = (cov_s[np.ix_(rows, rows)] @ BCi.reshape(rows.size, 3 * N)).reshape(rows.size, N, 3)
     cov_P = Ci + np.matmul(np.transpose(BCi, (1, 2, 0)), np.transpose(T, (1, 0, 2)))
     return 0.5 * (cov_s + cov_s.T), 0.5 * (cov_P + np.transpose(cov_P, (0, 2, 1)))
@@ -467,7 +539,8 @@ def levenberg_marquardt(x: Variables, obs: Observations, fac: Factors, active: n
     abs_tol = 0.01 means a step of about 0.1 sigma). Lambda: Marquardt-scaled, starting at 1e-6
     and shrinking up to 10x per good step (the window's information is badly conditioned, IMU
     against landmarks, so relative damping must get small for Gauss-Newton's quadratic tail)."""
-    sysm = assemble(x, obs, fac)
+    plan = _repro_plan(obs, np.flatnonzero(obs.active), x.K, x.P.shape[0])   # fixed during the solve
+    sysm = assemble(x, obs, fac, plan=plan)
     cost0 = sysm.cost
     lam, nu, accepted, converged, it = _LAMBDA0, 2.0, 0, False, 0
     while it < max_iterations:
@@ -480,7 +553,7 @@ def levenberg_marquardt(x: Variables, obs: Observations, fac: Factors, active: n
             continue
         dxs, dP, pred = step
         x_new = x.boxplus(dxs, dP)
-        sys_new = assemble(x_new, obs, fac, trial=True)
+        sys_new = assemble(x_new, obs, fac, trial=True, plan=plan)
         actual = sysm.cost - sys_new.cost
         if sys_new.valid and actual > 0.0 and pred > 0.0:
             rho = actual / pred

@@ -16,11 +16,13 @@ the exposure time, so the last IMU interval is split exactly at the keyframe tim
 the filter used there (linear between samples, held over gaps longer than imu.max_gap_s): the
 preintegrated input is the same piecewise-linear signal the filter propagated with.
 
-Runner modes (config.window.threaded):
+Runner modes (config.window.threaded, config.window.worker):
 - synchronous (default): the solve runs as soon as the keyframe's preintegration is complete
   (inside the IMU hook, between filter updates); the result is applied at the start of the next
   camera update. Deterministic: the same input gives bit-identical output run to run.
-- threaded: one worker thread owns the SlidingWindow. At most one job is pending: keyframes that
+- threaded: one worker owns the SlidingWindow: a low-priority worker process (window.worker:
+  process, the default; no GIL or CPU priority shared with the filter, see WindowRunner) or a
+  worker thread (window.worker: thread). At most one job is pending: keyframes that
   arrive while a solve runs are merged into the next job (all are added to the window, one solve
   for them; `merged` counts the skipped solves). The newest finished result is applied at the start
   of the next camera update, never during one.
@@ -39,15 +41,19 @@ are logged and counted (`failed`); anything else is re-raised in the filter's th
 from __future__ import annotations
 
 import logging
+import os
+import pickle
+import signal
 import threading
 import time
+import weakref
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..config import Config, ImuConfig
-from ..errors import R2liveError
+from ..errors import ConfigError, EstimatorError, R2liveError
 from .imu import gravity_vector
 from .state import POSE_NAMES
 
@@ -124,16 +130,53 @@ class RunnerStats:
     merged: int = 0          # solves skipped because a newer keyframe arrived first (threaded)
     failed: int = 0
     applied: int = 0
+    crashed: int = 0         # worker process deaths (process mode; the runner falls back to a thread)
+
+
+class WindowWorkerError(EstimatorError):
+    """The sliding-window worker process could not start or died (process mode)."""
+
+
+_PRIORITIES = ("idle", "nice", "normal")
 
 
 class WindowRunner:
-    """Runs `window.add_keyframe` + `window.solve` synchronously or on one worker thread.
+    """Runs `window.add_keyframe` + `window.solve` synchronously, on a worker thread, or in a worker
+    process (window.worker).
 
-    `poll()` returns the newest finished (WindowResult, frame_indices of its keyframes) or None."""
+    `poll()` returns the newest finished (WindowResult, frame_indices of its keyframes) or None.
 
-    def __init__(self, window, threaded: bool = False):
+    Process mode: the window (a SlidingWindow: NumPy/SciPy only, no Taichi) is pickled once into a
+    worker process started with "spawn" (a fresh interpreter: no Taichi runtime or threads forked
+    into it) at the lowest CPU priority (`priority`: "idle" = SCHED_IDLE where available, else
+    nice 19; "nice" = nice 19; "normal"), so the filter's threads win the cores and there is no
+    shared GIL. SCHED_IDLE runs the solve only on otherwise idle cores: on a machine loaded by other
+    work it starves (tunnel 20 s at load 8-10 on 2 cores: 26-34 solves for 142 keyframes, the rest
+    merged), which delays the window's results but never the filter. The worker owns the window from then on; each
+    job (keyframes merged while the worker was busy, their landmark priors as stacked arrays) goes
+    over a pipe and the WindowResult comes back the same way. A small dispatcher thread in the
+    filter's process waits on the pipe (blocking reads release the GIL); the one-pending-job and
+    merge semantics are those of the thread mode. If the process cannot start or dies, a
+    `WindowWorkerError` is logged and counted (`crashed`) and the runner continues on a worker
+    thread with the window as it was handed over (its history restarts); with
+    on_crash="raise" the error is raised at the next `poll()` instead. `close()` (or leaving the
+    runner as a context manager) stops the worker: no orphan process is left."""
+
+    default_priority: str = "idle"     # process mode's CPU priority when none is given (tests may lift it)
+
+    def __init__(self, window, threaded: bool = False, worker: str = "thread", on_crash: str = "fallback",
+                 priority: str | None = None):
         self.window = window
-        self.threaded = bool(threaded)
+        mode = ("process" if worker == "process" else "thread") if threaded else "sync"
+        if worker not in ("thread", "process"):
+            raise ConfigError(f"window.worker must be 'thread' or 'process', got {worker!r}")
+        if on_crash not in ("fallback", "raise"):
+            raise ConfigError(f"on_crash must be 'fallback' or 'raise', got {on_crash!r}")
+        priority = self.default_priority if priority is None else priority
+        if priority not in _PRIORITIES:
+            raise ConfigError(f"priority must be one of {_PRIORITIES}, got {priority!r}")
+        self.mode, self.on_crash, self.priority = mode, on_crash, priority
+        self.threaded = mode != "sync"
         self.stats = RunnerStats()
         self._cond = threading.Condition()
         self._jobs: list[tuple] = []
@@ -143,11 +186,16 @@ class WindowRunner:
         self._result = None
         self._error: BaseException | None = None
         self._thread: threading.Thread | None = None
-        self.solve_cpu_ms: deque[float] = deque(maxlen=100_000)   # thread CPU time per solve (ms)
+        self._proc = None
+        self._conn = None
+        self._closed = False                                   # close() began: no fallback solves
+        self._recent_ids: deque = deque(maxlen=max(int(getattr(getattr(window, "cfg", None), "keyframes", 0) or 0) + 1, 1))
+        self.solve_cpu_ms: deque[float] = deque(maxlen=100_000)   # solver CPU time per solve (ms)
         if self.threaded:
             self._thread = threading.Thread(target=self._loop, name="r2live-window", daemon=True)
             self._thread.start()
 
+    # 1. public interface ------------------------------------------------------------------------
     def submit(self, kf, landmarks: dict) -> None:
         self.stats.submitted += 1
         if not self.threaded:
@@ -170,20 +218,48 @@ class WindowRunner:
         return res
 
     def close(self, drain: bool = True, timeout_s: float = 30.0) -> None:
-        """Stop the worker (after the pending job when `drain`)."""
-        if self._thread is None:
-            return
-        with self._cond:
-            if not drain:
-                self._jobs.clear()
-            self._stop = True
-            self._cond.notify()
-        self._thread.join(timeout_s)
-        if self._thread.is_alive():
-            log.warning("sliding-window worker did not stop within %.0f s", timeout_s)
-        self._thread = None
+        """Stop the worker (after the pending job when `drain`); the worker process is joined, and
+        terminated if it does not exit within `timeout_s`."""
+        if self._thread is not None:
+            with self._cond:
+                if not drain:
+                    self._jobs.clear()
+                    self._closed = True
+                self._stop = True
+                self._cond.notify()
+            if not drain and self._proc is not None:
+                self._kill_process()                           # do not wait for a running solve
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.warning("sliding-window worker did not stop within %.0f s", timeout_s)
+            self._thread = None
+        self._closed = True
+        self._stop_process(timeout_s)
 
+    finish = close
+
+    def __enter__(self) -> "WindowRunner":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(drain=exc_type is None)
+
+    @property
+    def worker_pid(self) -> int | None:
+        """The worker process id (process mode, while it runs), else None."""
+        return self._proc.pid if self._proc is not None else None
+
+    # 2. worker loop (thread, or dispatcher of the process) ---------------------------------------
     def _loop(self) -> None:
+        if self.mode == "process":                            # started here: the filter never waits
+            try:
+                self._start_process()
+            except Exception as exc:  # noqa: BLE001 - any start failure: run on this thread instead
+                self._process_failed(WindowWorkerError(
+                    f"sliding-window worker process could not start ({type(exc).__name__}: {exc}); "
+                    "solving on a worker thread instead (set window.worker: thread to silence this)"))
+            if self._proc is not None:
+                self._handshake()
         while True:
             with self._cond:
                 while not self._jobs and not self._stop:
@@ -191,7 +267,10 @@ class WindowRunner:
                 if not self._jobs:
                     return
                 jobs, self._jobs = self._jobs, []
-            self._run(jobs)
+            if self._proc is not None:
+                self._run_remote(jobs)
+            else:
+                self._run(jobs)
 
     def _run(self, jobs: list[tuple]) -> None:
         c0 = time.thread_time()
@@ -202,20 +281,207 @@ class WindowRunner:
             res = self.window.solve()
             self.solve_cpu_ms.append((time.thread_time() - c0) * 1e3)
         except _EXPECTED as exc:
-            self.stats.failed += 1
-            log.warning("sliding-window solve failed (%s: %s); the filter continues without it",
-                        type(exc).__name__, exc)
+            self._count_failure(exc)
             return
         except Exception as exc:  # noqa: BLE001 - handed to the filter's thread, re-raised in poll()
             with self._cond:
                 self._error = exc
             return
+        self._finished(res, [])
+
+    def _count_failure(self, exc) -> None:
+        self.stats.failed += 1
+        log.warning("sliding-window solve failed (%s: %s); the filter continues without it",
+                    type(exc).__name__, exc)
+
+    def _finished(self, res, frames_new: list[int]) -> None:
+        self._frames.extend(frames_new)
         self.stats.solves += 1
         n = len(res.keyframes)
         self._frames = self._frames[-max(n, 1):]
         frames = list(getattr(res, "frame_indices", None) or (self._frames[-n:] if n else []))
         with self._cond:
             self._result = (res, frames)
+
+    # 3. process mode -------------------------------------------------------------------------------
+    def _start_process(self) -> None:
+        import multiprocessing as mp  # noqa: PLC0415
+
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe(duplex=True)
+        added = {k: v for k, v in _CHILD_ENV.items() if k not in os.environ}
+        os.environ.update(added)                               # the child's BLAS reads it at import
+        try:
+            proc = ctx.Process(target=_process_main, args=(child, self.priority), name="r2live-window-worker",
+                               daemon=True)
+            proc.start()
+        finally:
+            for k in added:
+                os.environ.pop(k, None)
+        child.close()
+        self._proc, self._conn = proc, parent
+        self._finalizer = weakref.finalize(self, _terminate, proc, parent)   # no orphan if never closed
+        parent.send(self.window)                               # the empty window, once
+
+    def _handshake(self) -> None:
+        """Wait (on the dispatcher thread, not the filter's) until the worker has imported and
+        unpickled the window (about 1-2 s for a fresh interpreter)."""
+        try:
+            ok = self._recv()
+            if ok != ("ready", self._proc.pid):
+                raise WindowWorkerError(f"sliding-window worker: unexpected handshake {ok!r}")
+        except WindowWorkerError as exc:
+            self._process_failed(exc)
+
+    def _recv(self):
+        """The next message from the worker; WindowWorkerError when it died."""
+        try:
+            return self._conn.recv()
+        except (EOFError, OSError) as exc:
+            code = self._proc.exitcode if self._proc is not None else None
+            raise WindowWorkerError(f"sliding-window worker process died (exit code {code}, "
+                                    f"{type(exc).__name__})") from exc
+
+    def _run_remote(self, jobs: list[tuple]) -> None:
+        frames = [int(kf.frame_index) for kf, _ in jobs]
+        try:
+            self._conn.send([(kf, self._pack_landmarks(kf, lms)) for kf, lms in jobs])
+            msg = self._recv()
+        except (WindowWorkerError, OSError) as exc:
+            if self._closed:
+                return
+            err = exc if isinstance(exc, WindowWorkerError) else WindowWorkerError(f"worker pipe failed: {exc}")
+            self._process_failed(err)
+            if self.on_crash == "fallback":
+                self._run(jobs)                                # this job on the fallback thread's window
+            return
+        kind = msg[0]
+        if kind == "result":
+            self.solve_cpu_ms.append(float(msg[2]))
+            self._finished(msg[1], frames)
+        elif kind == "failed":
+            self._frames.extend(frames)
+            self._count_failure(msg[1])
+        else:                                                  # "error": a bug in the worker
+            self._frames.extend(frames)
+            with self._cond:
+                self._error = msg[1]
+
+    def _pack_landmarks(self, kf, lms: dict) -> tuple:
+        """Landmark priors as stacked arrays (ids, P (L, 3), cov (L, 3, 3), full (L,)), restricted to
+        the ids the last window.keyframes + 1 keyframes observe (the window ignores the others;
+        window.SlidingWindow._merge_landmarks), so the pipe carries a few arrays, not a dict."""
+        self._recent_ids.append(np.asarray(kf.ids, np.int64))
+        seen = set(np.concatenate(list(self._recent_ids)).tolist())
+        keys = [i for i in lms if int(i) in seen]
+        ids = np.array(keys, np.int64)
+        P = np.array([np.asarray(lms[i][0], np.float64).reshape(3) for i in keys]).reshape(-1, 3)
+        C = np.array([np.asarray(lms[i][1], np.float64).reshape(3, 3) for i in keys]).reshape(-1, 3, 3)
+        full = np.array([bool(lms[i][2]) if len(lms[i]) > 2 else False for i in keys], bool)
+        return ids, P, C, full
+
+    def _process_failed(self, err: WindowWorkerError) -> None:
+        if self._closed:                                       # close() stopped the worker: not a crash
+            self._kill_process()
+            return
+        self.stats.crashed += 1
+        self.mode = "thread"
+        self._kill_process()
+        if self.on_crash == "raise":
+            with self._cond:
+                self._error = err
+            log.error("%s", err)
+        else:
+            log.warning("%s; continuing on a worker thread", err)
+
+    def _kill_process(self) -> None:
+        if self._proc is not None:
+            self._finalizer.detach()
+            _terminate(self._proc, self._conn)
+            self._proc = self._conn = None
+
+    def _stop_process(self, timeout_s: float) -> None:
+        if self._proc is None:
+            return
+        proc, conn = self._proc, self._conn
+        self._finalizer.detach()
+        try:
+            conn.send(None)                                    # orderly exit
+        except OSError:
+            pass
+        proc.join(timeout_s)
+        if proc.is_alive():
+            log.warning("sliding-window worker process did not exit within %.0f s; terminating it", timeout_s)
+        _terminate(proc, conn)
+        self._proc = self._conn = None
+
+
+_CHILD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _terminate(proc, conn) -> None:
+    """Close the pipe, terminate (then kill) the worker process if alive, reap it."""
+    try:
+        conn.close()
+    except OSError:
+        pass
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(2.0)
+        if proc.is_alive():
+            proc.kill()
+    proc.join(2.0)
+
+
+def _lower_priority(priority: str = "idle") -> str:
+    """CPU priority of this process: "idle" = SCHED_IDLE where available (runs only on otherwise
+    idle cores), else nice 19; "nice" = nice 19; "normal" = unchanged."""
+    if priority == "idle":
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return "SCHED_IDLE"
+        except (AttributeError, OSError):
+            priority = "nice"
+    if priority == "nice":
+        try:
+            os.nice(19 - os.nice(0))
+            return "nice 19"
+        except OSError:
+            pass
+    return "default"
+
+
+def _process_main(conn, priority: str = "idle") -> None:
+    """Worker process: receives the window once, then job lists; replies per job with
+    ("result", WindowResult, cpu_ms), ("failed", exc) for numerical failures or ("error", exc).
+    Ctrl-C is left to the filter's process (which stops this one through close())."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _lower_priority(priority)
+    window = conn.recv()
+    conn.send(("ready", os.getpid()))
+    while True:
+        try:
+            jobs = conn.recv()
+        except (EOFError, OSError):
+            return                                             # the filter's process went away
+        if jobs is None:
+            return
+        c0 = time.process_time()
+        try:
+            for kf, (ids, P, C, full) in jobs:
+                window.add_keyframe(kf, {int(i): (P[n], C[n], bool(full[n])) for n, i in enumerate(ids)})
+            res = window.solve()
+            msg = ("result", res, (time.process_time() - c0) * 1e3)
+        except _EXPECTED as exc:
+            msg = ("failed", exc)
+        except Exception as exc:  # noqa: BLE001 - a bug: re-raised in the filter's process
+            msg = ("error", exc)
+        try:
+            conn.send(msg)
+        except (pickle.PicklingError, TypeError, AttributeError) as exc:
+            conn.send(("error", WindowWorkerError(f"worker reply could not be pickled: {exc!r} ({msg[1]!r})")))
+        except (EOFError, OSError):
+            return
 
 
 # ---- integration into the camera handler -----------------------------------------------------------
@@ -246,7 +512,8 @@ class WindowIntegration:
         self.cfg = config
         self.imu_cfg = imu_config
         self.noise = _imu_noise(ImuNoise, imu_config)
-        self.runner = WindowRunner(window, threaded=bool(getattr(config.window, "threaded", False)))
+        self.runner = WindowRunner(window, threaded=bool(getattr(config.window, "threaded", False)),
+                                   worker=str(getattr(config.window, "worker", "thread")))
         self.td0_s = float(td0_s)
         self.max_td_change_s = float(getattr(config.window, "time_offset_max_change_s", 0.05))
         self.imu = ImuTrack(imu_config.max_gap_s)
@@ -344,10 +611,11 @@ class WindowIntegration:
         """Refined positions into the LandmarkManager; LiDAR-placed landmarks keep their position
         when camera.depth_prior_over_triangulation (the front end's policy: the LiDAR depth fixes the
         scale; the window uses them as full-weight priors but does not move them), unless
-        `keep_lidar_landmarks` says otherwise."""
+        `keep_lidar_landmarks` says otherwise; window.refine_lidar_landmarks writes them back too."""
         keep_lidar = self.keep_lidar_landmarks
         if keep_lidar is None:
-            keep_lidar = bool(getattr(self.cfg.camera, "depth_prior_over_triangulation", False))
+            keep_lidar = bool(getattr(self.cfg.camera, "depth_prior_over_triangulation", False)) and not bool(
+                getattr(self.cfg.window, "refine_lidar_landmarks", False))
         n = 0
         for k, i in enumerate(np.asarray(res.ids, np.int64)):
             lm = manager.landmarks.get(int(i))
@@ -400,4 +668,4 @@ def _imu_noise(ImuNoise, cfg: ImuConfig):
                     gyro_random_walk=cfg.gyro_random_walk, accel_random_walk=cfg.accel_random_walk)
 
 
-__all__ = ["ImuTrack", "RunnerStats", "WindowRunner", "WindowIntegration"]
+__all__ = ["ImuTrack", "RunnerStats", "WindowRunner", "WindowWorkerError", "WindowIntegration"]

@@ -36,6 +36,26 @@ class LandmarkErrors:
         return {"n": int(e.size), "median_m": float(np.median(e)), "p90_m": float(np.percentile(e, 90)),
                 "mean_m": float(e.mean()), "frac_below_0_1m": float(np.mean(e < 0.1))}
 
+    def subset(self, mask: np.ndarray) -> "LandmarkErrors":
+        """The landmarks selected by a boolean mask (N,)."""
+        m = np.asarray(mask, bool).reshape(-1)
+        if m.size != self.errors_m.size:
+            raise ValueError(f"mask of {m.size} entries for {self.errors_m.size} landmarks")
+        return LandmarkErrors(self.errors_m[m], self.valid[m])
+
+    def binned(self, values: np.ndarray, edges) -> dict:
+        """Summaries of the landmarks grouped by `values` (N,) into [edges[i], edges[i+1]) bins,
+        keyed "lo-hi" (the last bin is open: "lo+"); e.g. by range (m) or observation count."""
+        v = np.asarray(values, np.float64).reshape(-1)
+        if v.size != self.errors_m.size:
+            raise ValueError(f"{v.size} values for {self.errors_m.size} landmarks")
+        e = list(edges)
+        out = {}
+        for lo, hi in zip(e, e[1:] + [np.inf]):
+            key = f"{lo:g}+" if not np.isfinite(hi) else f"{lo:g}-{hi:g}"
+            out[key] = self.subset((v >= lo) & (v < hi)).summary()
+        return out
+
 
 def transform_points(R: np.ndarray, t: np.ndarray, P: np.ndarray, scale: float = 1.0) -> np.ndarray:
     """scale * R P + t row-wise (N, 3)."""
