@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 
 def _overrides(items: list[str]) -> dict:
@@ -26,7 +27,7 @@ def _overrides(items: list[str]) -> dict:
     for it in items:
         key, _, val = it.partition("=")
         sec, _, name = key.partition(".")
-        out.setdefault(sec, {})[name] = json.loads(val) if val[:1] in "[{0123456789-tf" else val
+        out.setdefault(sec, {})[name] = yaml.safe_load(val)   # YAML: numbers, true/false, lists, words
     return out
 
 

@@ -135,9 +135,9 @@ def test_lidar_blockage_no_divergence(demo_clean, demo_lidarblock):
 
 
 @slow
-@pytest.mark.xfail(strict=True, reason="issue 5 target narrowly missed: with the LiDAR blocked 3 s the LIVO ATE "
-                   "is 2.2x the clean run (0.019 vs 0.0086 m, seed 3); the camera bounds the IMU-only drift "
-                   "but not fully (rot rmse 0.47 vs 0.39 deg)")
+@pytest.mark.xfail(strict=True, reason="issue 5 target missed: with the LiDAR blocked 3 s the LIVO ATE is 2.6x "
+                   "the clean run (0.018 vs 0.007 m, seed 3; the clean run improved, the blocked one did not); "
+                   "the camera bounds the IMU-only drift but not fully (rot rmse 0.42 vs 0.29 deg)")
 def test_lidar_blockage_within_twice_clean(demo_clean, demo_lidarblock):
     assert demo_lidarblock["acc"]["ate_rmse_m"] <= 2.0 * demo_clean["acc"]["ate_rmse_m"]
 
