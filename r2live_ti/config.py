@@ -134,7 +134,7 @@ class FilterConfig:
     init_accel_bias_std: float = param(0.05, "m/s^2", "initial accelerometer bias standard deviation", min=0.0)
     init_ext_rot_std_rad: float = param(0.01, "rad", "initial camera-IMU rotation standard deviation", min=0.0)
     init_ext_pos_std_m: float = param(0.01, "m", "initial camera-IMU translation standard deviation", min=0.0)
-    estimate_extrinsic: bool = param(True, "-", "estimate the camera-IMU extrinsic online")
+    estimate_extrinsic: bool = param(True, "-", "estimate the camera-IMU extrinsic online; the camera update corrects it only with camera.anchor_landmarks (calibration runs) or camera.extrinsic_from_fixed_landmarks, see there")
     min_lidar_inliers: int = param(30, "points", "a scan with fewer valid point-to-plane correspondences does not update the state (flagged too_few_correspondences)", min=1)
     degenerate_min_info: float = param(400.0, "1/m^2", "a frame is flagged degenerate when the smallest eigenvalue of the position part of the LiDAR information block is below this (400 = 5 cm from LiDAR alone)", min=0.0)
     map_evict_every_scans: int = param(10, "scans", "evict map voxels farther than map.evict_radius_m every this many scans (0 = never)", min=0)
@@ -192,7 +192,7 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class WindowConfig:
-    enabled: bool = param(False, "-", "run the sliding-window factor graph (R2LIVE Section V): turn on when the camera time offset t_d is unknown or suspect. bench_window_e2e, true t_d 20 ms: building 90 s started at t_d = 0: t_d error -1.95 ms, LIVO ATE 0.027 m (without the window and t_d wrongly 0: 0.083 m, earlier measurement); with a calibrated t_d, window vs none: building 0.029 vs 0.027 m, tunnel 20 s 0.150 vs 0.151 m, demo 14 s 0.0071 vs 0.0076 m. Its t_d is within 0.6 ms when the filter's extrinsic is right (filter.estimate_extrinsic off, calibrated): the -2 ms is the filter's extrinsic drift (2.4 cm) coupling into t_d")
+    enabled: bool = param(False, "-", "run the sliding-window factor graph (R2LIVE Section V): turn on when the camera time offset t_d is unknown or suspect. bench_window_e2e, true t_d 20 ms, one seed each: building 90 s, t_d started at 0: t_d error -0.36 ms, LIVO ATE 0.014 m (0.017 m without the window); started at the truth: -0.44 ms, 0.013 m; tunnel 20 s 0.014 m (from the truth) / 0.005 m (from 0) vs 0.007 m; demo 14 s 0.007 m either way")
     keyframes: int = param(10, "keyframes", "window size", min=2)
     max_iterations: int = param(8, "-", "Levenberg-Marquardt iterations per solve", min=1)
     huber_px: float = param(1.5, "px", "Huber threshold of the reprojection factors", min=0.0)
