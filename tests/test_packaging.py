@@ -23,4 +23,4 @@ def test_wheel_maps_kernels_and_apps_into_the_package(tmp_path):
         assert required in names, required
     assert not any(n.startswith(("kernels/", "apps/", "tests/")) for n in names)
     entry = [n for n in names if n.endswith("entry_points.txt")]
-    assert entry and "r2live-mapper = r2live_ti.apps.mapper.cli:main" in zipfile.ZipFile(wheels[0]).read(entry[0]).decode()
+    assert entry and "r2live-mapper = r2live_ti.apps.mapper.cli:entry" in zipfile.ZipFile(wheels[0]).read(entry[0]).decode()

@@ -1,6 +1,6 @@
 """`python -m r2live_ti.apps.mapper` is `r2live-mapper`."""
 import sys
 
-from .cli import main
+from .cli import entry
 
-sys.exit(main())
+sys.exit(entry())

@@ -8,6 +8,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -339,5 +340,19 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def entry() -> int:
+    """The process entry point (`r2live-mapper`, `python -m r2live_ti.apps.mapper`): `main`, then
+    SIGINT/SIGTERM ignored for the interpreter's teardown. The outputs are complete by then; Python's
+    finalisation resets Python-level handlers to the default action, so a Ctrl-C arriving in that
+    last moment would otherwise kill the process (exit status -2) instead of the documented 0/130."""
+    try:
+        rc = main()
+    except KeyboardInterrupt:  # between the run's own handler and main's
+        rc = 130
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+    return rc
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())
