@@ -266,22 +266,46 @@ def _awkward_clouds(rng):
     yield np.full((7, 3), np.nan, np.float32)
 
 
-def test_fast_grouping_equals_common_grouping():
-    """voxel_map's insert-path grouping (voxel_keys_fast, stable_key_order, group_by_voxel_fast)
-    gives exactly map.common's keys, stable order and InsertBatch."""
-    from r2live_ti.map.common import group_by_voxel, voxel_keys
-    from r2live_ti.map.voxel_map import group_by_voxel_fast, stable_key_order, voxel_keys_fast
+def _reference_voxel_keys(pts, voxel_size_m):
+    """The defining computation of map.common.voxel_keys: floor in float64, (N, 3) reductions."""
+    from r2live_ti.map.common import KEY_LIMIT
+
+    with np.errstate(invalid="ignore"):
+        k = np.floor(pts.astype(np.float64) / float(voxel_size_m))
+    ok = np.all(np.isfinite(k), axis=1) & np.all(np.abs(k) < KEY_LIMIT, axis=1)
+    k[~ok] = 0
+    return k.astype(np.int32), ok
+
+
+def _reference_group_by_voxel(pts, voxel_size_m):
+    """(points, keys, packed, offsets, n_invalid) by a stable argsort of the packed keys."""
+    keys, ok = _reference_voxel_keys(pts, voxel_size_m)
+    pts, keys = pts[ok], keys[ok]
+    packed = pack_keys(keys)
+    order = np.argsort(packed, kind="stable")
+    ps = packed[order]
+    starts = np.flatnonzero(np.r_[True, ps[1:] != ps[:-1]]) if len(ps) else np.zeros(0, np.int64)
+    return {"points": np.ascontiguousarray(pts[order]), "keys": np.ascontiguousarray(keys[order][starts]),
+            "packed": ps[starts], "offsets": np.r_[starts, len(ps)].astype(np.int32),
+            "n_invalid": int((~ok).sum())}
+
+
+def test_insert_grouping_equals_its_definition():
+    """map.common's insert-path grouping (column-wise voxel_keys, composite-key stable_key_order,
+    group_by_voxel) gives exactly the keys, stable order and InsertBatch of the straightforward
+    definition (axis reductions, stable argsort of the packed keys)."""
+    from r2live_ti.map.common import group_by_voxel, stable_key_order, voxel_keys
 
     rng = np.random.default_rng(11)
     for pts in _awkward_clouds(rng):
-        k_ref, ok_ref = voxel_keys(pts, 0.5)
-        k, ok = voxel_keys_fast(pts, 0.5)
+        k_ref, ok_ref = _reference_voxel_keys(pts, 0.5)
+        k, ok = voxel_keys(pts, 0.5)
         np.testing.assert_array_equal(k, k_ref)
         np.testing.assert_array_equal(ok, ok_ref)
         np.testing.assert_array_equal(stable_key_order(k), np.argsort(pack_keys(k), kind="stable"))
-        a, b = group_by_voxel(pts, 0.5), group_by_voxel_fast(pts, 0.5)
-        assert a.n_invalid == b.n_invalid
+        a, b = _reference_group_by_voxel(pts, 0.5), group_by_voxel(pts, 0.5)
+        assert a["n_invalid"] == b.n_invalid
         for name in ("points", "keys", "packed", "offsets"):
-            x, y = getattr(a, name), getattr(b, name)
+            x, y = a[name], getattr(b, name)
             assert x.dtype == y.dtype and x.shape == y.shape, name
             np.testing.assert_array_equal(x, y, err_msg=name)

@@ -124,12 +124,52 @@ def as_pose(R_GI, p_GI) -> tuple[np.ndarray, np.ndarray]:
 
 
 def voxel_keys(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """int32 voxel keys (N, 3) and a mask of points that are finite and inside the key range."""
+    """int32 voxel keys (N, 3) and a mask of points that are finite and inside the key range.
+    Column-wise (NumPy's (N, 3) axis reductions are ~30x slower): |k| < KEY_LIMIT is False for nan
+    and inf, so one comparison covers both tests."""
     with np.errstate(invalid="ignore"):
-        k = np.floor(points.astype(np.float64) / float(voxel_size_m))
-    ok = np.all(np.isfinite(k), axis=1) & np.all(np.abs(k) < KEY_LIMIT, axis=1)
-    k[~ok] = 0
+        k = np.floor(np.asarray(points).astype(np.float64) / float(voxel_size_m))
+    inside = np.abs(k) < KEY_LIMIT
+    ok = inside[:, 0] & inside[:, 1] & inside[:, 2]
+    if not ok.all():
+        k[~ok] = 0
     return k.astype(np.int32), ok
+
+
+def _key_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(stable order, sorted linear keys) of int32 keys (N >= 1, 3) in ascending packed-key order:
+    the keys re-packed relative to their minimum in mixed radix (the same lexicographic order),
+    the index in the low bits, so the composite values are unique and a plain sort gives the
+    stable order. None when the composite does not fit in 62 bits."""
+    n = keys.shape[0]
+    cols = [keys[:, a].astype(np.int64) for a in range(3)]
+    lo = [int(c.min()) for c in cols]
+    ext = [int(c.max()) - m + 1 for c, m in zip(cols, lo)]
+    ibits = max(1, int(n - 1).bit_length())
+    if ext[0] * ext[1] * ext[2] >= (1 << (62 - ibits)):
+        return None
+    comp = ((cols[0] - lo[0]) * ext[1] + (cols[1] - lo[1])) * ext[2] + (cols[2] - lo[2])
+    comp <<= ibits
+    comp |= np.arange(n, dtype=np.int64)
+    comp.sort()
+    return comp & ((1 << ibits) - 1), comp >> ibits
+
+
+def _sorted_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(stable order by packed key, the sorted keys as int64 values that differ exactly where the
+    voxel changes): `_key_order`, or the stable argsort of the packed keys when the keys are
+    spread too far apart for it."""
+    out = _key_order(keys) if keys.shape[0] else None
+    if out is not None:
+        return out
+    packed = pack_keys(keys)
+    order = np.argsort(packed, kind="stable")
+    return order, packed[order]
+
+
+def stable_key_order(keys: np.ndarray) -> np.ndarray:
+    """np.argsort(pack_keys(keys), kind="stable") for int32 keys (N, 3), several times faster."""
+    return _sorted_keys(keys)[0]
 
 
 def pack_keys(keys: np.ndarray) -> np.ndarray:
@@ -156,21 +196,26 @@ class InsertBatch:
 
 
 def group_by_voxel(points_G: np.ndarray, voxel_size_m: float) -> InsertBatch:
+    """Points grouped by voxel in ascending packed-key order, input order inside a voxel (module
+    docstring); non-finite / out-of-range points dropped and counted. The insert path of every
+    frame in both backends."""
     pts = as_points(points_G, "points_G")
     keys, ok = voxel_keys(pts, voxel_size_m)
-    n_invalid = int((~ok).sum())
-    if n_invalid:
+    n_invalid = 0
+    if not ok.all():
+        n_invalid = int(len(ok) - np.count_nonzero(ok))
         pts, keys = pts[ok], keys[ok]
-    packed = pack_keys(keys)
-    order = np.argsort(packed, kind="stable")
-    packed_sorted = packed[order]
-    if len(packed_sorted):
-        starts = np.flatnonzero(np.r_[True, packed_sorted[1:] != packed_sorted[:-1]])
-    else:
-        starts = np.zeros(0, dtype=np.int64)
-    offsets = np.r_[starts, len(packed_sorted)].astype(np.int32)
-    return InsertBatch(points=np.ascontiguousarray(pts[order]), keys=np.ascontiguousarray(keys[order][starts]),
-                       packed=packed_sorted[starts], offsets=offsets, n_invalid=n_invalid)
+    order, lin = _sorted_keys(keys)
+    new = np.empty(len(lin), bool)
+    if len(lin):
+        new[0] = True
+        np.not_equal(lin[1:], lin[:-1], out=new[1:])
+    starts = np.flatnonzero(new)
+    ukeys = keys.take(order[starts], axis=0)      # take: ~10x faster than fancy indexing of (N, 3)
+    offsets = np.empty(len(starts) + 1, np.int32)
+    offsets[:-1], offsets[-1] = starts, len(lin)
+    return InsertBatch(points=pts.take(order, axis=0), keys=ukeys, packed=pack_keys(ukeys),
+                       offsets=offsets, n_invalid=n_invalid)
 
 
 def voxel_centre_dist(keys: np.ndarray, voxel_size_m: float, sensor_p_G: np.ndarray) -> np.ndarray:

@@ -32,16 +32,15 @@ Policies (identical in both backends, see map/common.py and kernels/voxel_hash.p
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 
 import numpy as np
 
 from ..config import LidarConfig, MapConfig
 from ..errors import ConfigError, RuntimeBackendError
-from .common import (KEY_LIMIT, LOAD_EVICT, REJECT_REASONS, SIGMA2_FLOOR_FRAC, InsertBatch,
-                     LidarNormalEquations, UpdateParams, as_points, as_pose, empty_normal_equations,
-                     group_by_voxel, hard_limit, pack_keys, plan_room, unpack_keys)
+from .common import (LOAD_EVICT, REJECT_REASONS, SIGMA2_FLOOR_FRAC, LidarNormalEquations, UpdateParams,
+                     as_points, as_pose, empty_normal_equations, group_by_voxel, hard_limit, pack_keys,
+                     plan_room, stable_key_order, unpack_keys, voxel_keys)
 from .reference import NumpyVoxelMap
 
 log = logging.getLogger(__name__)
@@ -234,7 +233,7 @@ class TaichiVoxelMap:
     def insert(self, points_G: np.ndarray, sensor_p_G: np.ndarray) -> int:
         """Insert points (world frame, m) with downsampling; returns the number stored."""
         vh = self._vh
-        batch = group_by_voxel_fast(points_G, self.params.voxel_size_m)
+        batch = group_by_voxel(points_G, self.params.voxel_size_m)
         self.stats["dropped_invalid"] += batch.n_invalid
         n_batch = len(batch.packed)
         if n_batch == 0:
@@ -365,7 +364,7 @@ class TaichiVoxelMap:
                 and np.array_equal(last[0].view(np.int32), pts.view(np.int32))):  # bitwise: 10x faster
             return last[1], last[2]                                                # than equal_nan
         with np.errstate(invalid="ignore", over="ignore"):
-            keys, _ = voxel_keys_fast(pts.astype(np.float64) @ R.T + t, self.params.voxel_size_m)
+            keys, _ = voxel_keys(pts.astype(np.float64) @ R.T + t, self.params.voxel_size_m)
         perm = stable_key_order(keys)
         self._order_cache = (pts.copy(), pts.take(perm, axis=0), perm)
         return self._order_cache[1], perm
@@ -384,68 +383,3 @@ def unpack_result(res: np.ndarray, n_queried: int) -> LidarNormalEquations:
     rej = {r: int(res[lu.R_REJ + i]) for i, r in enumerate(REJECT_REASONS)}
     return LidarNormalEquations(A=A, b=res[lu.R_B:lu.R_B + 6].copy(), n_inliers=int(res[lu.R_COUNT]),
                                 sq_sum=float(res[lu.R_SQ]), n_queried=n_queried, rejected=rej)
-
-
-def voxel_keys_fast(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """map.common.voxel_keys (same keys and mask, tested) without its (N, 3) axis reductions, which
-    NumPy runs ~30x slower than column-wise operations: |k| < KEY_LIMIT is False for nan and inf."""
-    with np.errstate(invalid="ignore"):
-        k = np.floor(np.asarray(points).astype(np.float64) / float(voxel_size_m))
-    inside = np.abs(k) < KEY_LIMIT
-    ok = inside[:, 0] & inside[:, 1] & inside[:, 2]
-    if not ok.all():
-        k[~ok] = 0
-    return k.astype(np.int32), ok
-
-
-def _key_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """(stable order, sorted linear keys) of int32 keys (N >= 1, 3) in ascending packed-key order:
-    the keys re-packed relative to their minimum in mixed radix (the same lexicographic order),
-    the index in the low bits, so the composite values are unique and a plain sort gives the
-    stable order. None when the composite does not fit in 62 bits."""
-    n = keys.shape[0]
-    cols = [keys[:, a].astype(np.int64) for a in range(3)]
-    lo = [int(c.min()) for c in cols]
-    ext = [int(c.max()) - m + 1 for c, m in zip(cols, lo)]
-    ibits = max(1, int(n - 1).bit_length())
-    if ext[0] * ext[1] * ext[2] >= (1 << (62 - ibits)):
-        return None
-    comp = ((cols[0] - lo[0]) * ext[1] + (cols[1] - lo[1])) * ext[2] + (cols[2] - lo[2])
-    comp <<= ibits
-    comp |= np.arange(n, dtype=np.int64)
-    comp.sort()
-    return comp & ((1 << ibits) - 1), comp >> ibits
-
-
-def stable_key_order(keys: np.ndarray) -> np.ndarray:
-    """np.argsort(pack_keys(keys), kind="stable") for int32 keys (N, 3), several times faster
-    (see `_key_order`); falls back to the stable argsort for keys spread too far apart."""
-    if keys.shape[0] < 2:
-        return np.arange(keys.shape[0])
-    out = _key_order(keys)
-    return np.argsort(pack_keys(keys), kind="stable") if out is None else out[0]
-
-
-def group_by_voxel_fast(points_G: np.ndarray, voxel_size_m: float) -> InsertBatch:
-    """map.common.group_by_voxel (the same InsertBatch, tested), ~4x faster: the insert path of
-    every frame. Keys by `voxel_keys_fast`, the stable sort by `_key_order`."""
-    pts = as_points(points_G, "points_G")
-    keys, ok = voxel_keys_fast(pts, voxel_size_m)
-    n_invalid = 0
-    if not ok.all():
-        n_invalid = int(len(ok) - np.count_nonzero(ok))
-        pts, keys = pts[ok], keys[ok]
-    out = _key_order(keys) if len(pts) else None
-    if out is None:
-        batch = group_by_voxel(pts, voxel_size_m)
-        return dataclasses.replace(batch, n_invalid=n_invalid)
-    order, lin = out
-    new = np.empty(len(lin), bool)
-    new[0] = True
-    np.not_equal(lin[1:], lin[:-1], out=new[1:])
-    starts = np.flatnonzero(new)
-    ukeys = keys.take(order[starts], axis=0)      # take: ~10x faster than fancy indexing of (N, 3)
-    offsets = np.empty(len(starts) + 1, np.int32)
-    offsets[:-1], offsets[-1] = starts, len(lin)
-    return InsertBatch(points=pts.take(order, axis=0), keys=ukeys, packed=pack_keys(ukeys),
-                       offsets=offsets, n_invalid=n_invalid)
