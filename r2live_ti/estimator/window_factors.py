@@ -85,6 +85,31 @@ def _cross_rows(a: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.stack([a1 * p2 - a2 * p1, a2 * p0 - a0 * p2, a0 * p1 - a1 * p0], axis=2)
 
 
+def _project(p_I, R_IC, p_IC, xy, vel, dtd_s, S):
+    """From IMU-frame landmark positions p_I (n, 3): camera-frame p_C, the clamped 1/z, the
+    normalised projection and the whitened residual r (n, 2) of eq. (16) with the t_d shift."""
+    p_C = (p_I - p_IC) @ R_IC                                        # R_IC^T (p_I - p_IC)
+    z = p_C[:, 2]
+    iz = 1.0 / np.where(np.abs(z) > _MIN_Z, z, _MIN_Z)
+    proj = p_C[:, :2] * iz[:, None]
+    e = proj - (xy + vel * dtd_s[:, None])                           # cf. eq. (16), normalised plane
+    return p_C, iz, proj, _apply2(S, e)
+
+
+def _whitened_projection_jacobian(S, iz, proj, R_IC):
+    """S J_n (n, 2, 3) with J_n = [[1/z, 0, -x/z], [0, 1/z, -y/z]] (x, y = proj), and S J_n R_IC^T."""
+    n = iz.shape[0]
+    SJ = np.empty((n, 2, 3))
+    SJ[:, :, 0:2] = S * iz[:, None, None]
+    SJ[:, :, 2] = -_apply2(S, proj) * iz[:, None]
+    return SJ, (SJ.reshape(-1, 3) @ R_IC.T).reshape(n, 2, 3)
+
+
+def _apply2(S: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """S (n, 2, 2) times v (n, 2), row by row."""
+    return S[:, :, 0] * v[:, 0:1] + S[:, :, 1] * v[:, 1:2]
+
+
 def reprojection_factor(P_G, R_GI, p_GI, R_IC, p_IC, xy, vel, dtd_s, S, jacobians: bool = True
                         ) -> ReprojectionTerms:
     """Reprojection residuals (module docstring) of n observations, vectorised.
@@ -95,20 +120,10 @@ def reprojection_factor(P_G, R_GI, p_GI, R_IC, p_IC, xy, vel, dtd_s, S, jacobian
     mask them with `depth`. Row-vector identity used below: a [p]x = a x p."""
     n = P_G.shape[0]
     p_I = np.matmul((P_G - p_GI)[:, None, :], R_GI)[:, 0, :]        # R_GI^T (P_G - p_GI)
-    p_C = (p_I - p_IC) @ R_IC                                        # R_IC^T (p_I - p_IC)
-    z = p_C[:, 2]
-    zs = np.where(np.abs(z) > _MIN_Z, z, _MIN_Z)
-    iz = 1.0 / zs
-    proj = p_C[:, :2] * iz[:, None]
-    e = proj - (xy + vel * dtd_s[:, None])                           # cf. eq. (16), normalised plane
-    r = np.matmul(S, e[:, :, None])[:, :, 0]
+    p_C, iz, proj, r = _project(p_I, R_IC, p_IC, xy, vel, dtd_s, S)
     if not jacobians:
-        return ReprojectionTerms(r, z)
-    # S J_n with J_n = [[1/z, 0, -x/z], [0, 1/z, -y/z]]  (x, y = proj)
-    SJ = np.empty((n, 2, 3))
-    SJ[:, :, 0:2] = S * iz[:, None, None]
-    SJ[:, :, 2] = -np.matmul(S, proj[:, :, None])[:, :, 0] * iz[:, None]
-    SJ_CI = (SJ.reshape(-1, 3) @ R_IC.T).reshape(n, 2, 3)          # S J_n R_IC^T
+        return ReprojectionTerms(r, p_C[:, 2])
+    SJ, SJ_CI = _whitened_projection_jacobian(S, iz, proj, R_IC)    # S J_n, S J_n R_IC^T
     J_P = np.matmul(SJ_CI, np.transpose(R_GI, (0, 2, 1)))            # eq. (18) on the normalised plane
     J_pose = np.empty((n, 2, 6))
     J_pose[:, :, 0:3] = _cross_rows(SJ_CI, p_I)                      # eq. (17), dr_GI: S J_n R_IC^T [p_I]x
@@ -116,8 +131,8 @@ def reprojection_factor(P_G, R_GI, p_GI, R_IC, p_IC, xy, vel, dtd_s, S, jacobian
     J_glob = np.empty((n, 2, 7))
     J_glob[:, :, 0:3] = _cross_rows(SJ, p_C)                         # dr_IC: S J_n [p_C]x
     J_glob[:, :, 3:6] = -SJ_CI                                       # dp_IC
-    J_glob[:, :, 6] = -np.matmul(S, vel[:, :, None])[:, :, 0]        # dt_d through the feature velocity
-    return ReprojectionTerms(r, z, J_pose, J_glob, J_P)
+    J_glob[:, :, 6] = -_apply2(S, vel)                               # dt_d through the feature velocity
+    return ReprojectionTerms(r, p_C[:, 2], J_pose, J_glob, J_P)
 
 
 def _cross_rows_into(out: np.ndarray, a: np.ndarray, p: np.ndarray) -> None:
@@ -127,11 +142,6 @@ def _cross_rows_into(out: np.ndarray, a: np.ndarray, p: np.ndarray) -> None:
     out[:, :, 0] = a1 * p2 - a2 * p1
     out[:, :, 1] = a2 * p0 - a0 * p2
     out[:, :, 2] = a0 * p1 - a1 * p0
-
-
-def _apply2(S: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """S (n, 2, 2) times v (n, 2), row by row."""
-    return S[:, :, 0] * v[:, 0:1] + S[:, :, 1] * v[:, 1:2]
 
 
 def reprojection_sorted(P_G, R_GI, p_GI, bounds, R_IC, p_IC, xy, vel, dtd_s, S, jacobians: bool = True,
@@ -151,19 +161,11 @@ def reprojection_sorted(P_G, R_GI, p_GI, bounds, R_IC, p_IC, xy, vel, dtd_s, S, 
         a, b = bounds[k], bounds[k + 1]
         if b > a:
             np.matmul(P_G[a:b] - p_GI[k], R_GI[k], out=p_I[a:b])       # R_GI^T (P_G - p_GI)
-    p_C = (p_I - p_IC) @ R_IC                                        # R_IC^T (p_I - p_IC)
+    p_C, iz, proj, r = _project(p_I, R_IC, p_IC, xy, vel, dtd_s, S)
     z = p_C[:, 2]
-    zs = np.where(np.abs(z) > _MIN_Z, z, _MIN_Z)
-    iz = 1.0 / zs
-    proj = p_C[:, :2] * iz[:, None]
-    e = proj - (xy + vel * dtd_s[:, None])                           # cf. eq. (16), normalised plane
-    r = _apply2(S, e)
     if not jacobians:
         return r, z, None
-    SJ = np.empty((n, 2, 3))                                         # S J_n
-    SJ[:, :, 0:2] = S * iz[:, None, None]
-    SJ[:, :, 2] = -_apply2(S, proj) * iz[:, None]
-    SJ_CI = (SJ.reshape(-1, 3) @ R_IC.T).reshape(n, 2, 3)          # S J_n R_IC^T
+    SJ, SJ_CI = _whitened_projection_jacobian(S, iz, proj, R_IC)    # S J_n, S J_n R_IC^T
     J = np.empty((n, 2, 16)) if out is None else out
     JP = J[:, :, 13:16]
     for k in range(K):
