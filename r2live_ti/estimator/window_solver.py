@@ -115,6 +115,11 @@ class Observations:
     def __len__(self) -> int:
         return int(self.kf.size)
 
+    def take(self, idx: np.ndarray) -> "Observations":
+        """The observations `idx` (in that order)."""
+        return Observations(self.kf[idx], self.lm[idx], self.xy[idx], self.vel[idx], self.S[idx],
+                            self.td_used[idx], self.active[idx])
+
 
 @dataclass
 class Factors:
@@ -199,16 +204,11 @@ def _add_block(A: np.ndarray, g: np.ndarray, cols: np.ndarray, r: np.ndarray, J:
 @dataclass
 class _ReproPlan:
     """Index structures of the reprojection factors of observations `idx` (sorted by keyframe),
-    fixed during a solve: gathered per-observation data, keyframe ranges, the per-landmark
-    summation matrix and the flat scatter indices into A."""
+    fixed during a solve: the gathered observations, keyframe ranges, the per-landmark summation
+    matrix and the flat scatter indices into A."""
 
     idx: np.ndarray
-    kf: np.ndarray
-    lm: np.ndarray
-    xy: np.ndarray
-    vel: np.ndarray
-    S: np.ndarray
-    td_used: np.ndarray
+    obs: Observations                 # obs[idx], sorted by keyframe
     bounds: np.ndarray                # (K + 1,) observation range of each keyframe
     kfs: np.ndarray                   # keyframes with observations
     lm_sum: scipy.sparse.csr_matrix   # (N, n) 0/1: per-landmark sums of per-observation rows
@@ -222,7 +222,8 @@ def _repro_plan(obs: Observations, idx: np.ndarray, K: int, N: int) -> _ReproPla
     if kf.size > 1 and np.any(np.diff(kf) < 0):
         order = np.argsort(kf, kind="stable")
         idx, kf = idx[order], kf[order]
-    lm = obs.lm[idx]
+    sub = obs.take(idx)
+    lm = sub.lm
     bounds = np.searchsorted(kf, np.arange(K + 1))
     kfs = np.flatnonzero(np.diff(bounds) > 0)
     lm_sum = scipy.sparse.csr_matrix((np.ones(lm.size), (lm, np.arange(lm.size))), shape=(N, lm.size))
@@ -231,8 +232,7 @@ def _repro_plan(obs: Observations, idx: np.ndarray, K: int, N: int) -> _ReproPla
     cols = np.concatenate([rows, np.broadcast_to(o + np.arange(G_DIM), (kfs.size, G_DIM))], axis=1)
     a_pose = rows[:, :, None] * S_dim + cols[:, None, :]
     a_gp = (o + np.arange(G_DIM))[None, :, None] * S_dim + rows[:, None, :]
-    return _ReproPlan(idx, kf, lm, obs.xy[idx], obs.vel[idx], obs.S[idx], obs.td_used[idx], bounds, kfs,
-                      lm_sum, a_pose, a_gp)
+    return _ReproPlan(idx, sub, bounds, kfs, lm_sum, a_pose, a_gp)
 
 
 def _reprojection(x: Variables, fac: Factors, plan: _ReproPlan, sysm: System, trial: bool) -> None:
@@ -245,8 +245,9 @@ def _reprojection(x: Variables, fac: Factors, plan: _ReproPlan, sysm: System, tr
     if n == 0:
         return
     J = np.empty((n, 2, 17))                                       # [J (16) | r]: one GEMM gives J^T J and J^T r
-    r, depth, _ = reprojection_sorted(x.P[plan.lm], x.R, x.p, plan.bounds, x.R_IC, x.p_IC, plan.xy,
-                                      plan.vel, x.td_s - plan.td_used, plan.S, out=J)
+    ob = plan.obs
+    r, depth, _ = reprojection_sorted(x.P[ob.lm], x.R, x.p, plan.bounds, x.R_IC, x.p_IC, ob.xy, ob.vel,
+                                      x.td_s - ob.td_used, ob.S, out=J)
     if trial and np.any(depth <= fac.min_depth_m):              # a step moved a point behind a camera
         sysm.valid = False
         return
@@ -273,7 +274,7 @@ def _reprojection(x: Variables, fac: Factors, plan: _ReproPlan, sysm: System, tr
     # 2. state-landmark blocks and landmark blocks from J^T J_P per observation
     JP = J[:, :, 13:16]
     Bp = np.zeros((K, N, 6, 3))
-    Bp[plan.kf, plan.lm] = np.einsum("nai,naj->nij", J[:, :, :6], JP, optimize=True)   # unique pairs
+    Bp[ob.kf, ob.lm] = np.einsum("nai,naj->nij", J[:, :, :6], JP, optimize=True)   # unique pairs
     sysm.Bc[:6 * K] = np.transpose(Bp, (0, 2, 1, 3)).reshape(6 * K, N, 3)
     packed = np.einsum("nai,naj->nij", J[:, :, 6:17], JP, optimize=True).reshape(n, 33)   # globals, C, g_l
     tot = plan.lm_sum @ packed                                      # (N, 33), deterministic CSR order
