@@ -187,7 +187,6 @@ class CameraConfig:
     redetect_every: int = param(4, "frames", "front end: ... or when this many frames passed since the last detection (while the budget is not full)", min=1)
     klt_max_iterations: int = param(30, "-", "front end: KLT iterations per pyramid level at most", min=1)
     klt_epsilon_px: float = param(0.01, "px", "front end: KLT stops at a level when the update is smaller than this", min=0.0)
-    detect_strips: int = param(1, "-", "front end: compute the Shi-Tomasi corners in this many horizontal bands of the image (cache-sized, with two minimum distances of overlap; the same corners up to rare suppression chains: identical tracks on all 680 tunnel images); helps on a busy machine (detection 0.88x at a load of 4-5x the cores), may cost on an idle one (1.5x the pixels). 1 = one goodFeaturesToTrack call on the whole image", min=1, max=64)
 
 
 @dataclass(frozen=True)

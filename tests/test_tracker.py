@@ -268,31 +268,6 @@ def test_redetect_settings_come_from_the_config(big_texture):
     assert new_lazy == 1 and new_eager >= 4             # lazy: only the first frame (above half the budget)
 
 
-def test_band_detection_gives_the_whole_image_corners():
-    """camera.detect_strips > 1: the Shi-Tomasi corners computed in horizontal bands are those of
-    one goodFeaturesToTrack call on the whole image (same threshold, order and spacing), up to
-    suppression chains across band edges."""
-    from r2live_ti.estimator.vision.tracker import _gftt_strips
-
-    same = common = total = 0
-    for seed in range(4):
-        img = band_limited(20 + seed)
-        mask = np.full(img.shape, 255, np.uint8)
-        mask[:11], mask[-11:], mask[:, :11], mask[:, -11:] = 0, 0, 0, 0
-        cv2.circle(mask, (300, 250), 90, 0, -1)
-        ref = cv2.goodFeaturesToTrack(img, 600, 0.01, 20.0, mask=mask, blockSize=3).reshape(-1, 2)
-        got = _gftt_strips(img, mask, 600, 0.01, 20.0, 4)
-        same += np.array_equal(ref, got)
-        common += len({tuple(x) for x in ref} & {tuple(x) for x in got})
-        total += len(ref)
-        assert abs(len(got) - len(ref)) <= 0.03 * len(ref) and np.array_equal(got[0], ref[0])
-        assert mask[got[:, 1].astype(int), got[:, 0].astype(int)].all()
-    assert same >= 2 and common >= 0.97 * total
-    cfg = CameraConfig(detect_strips=4)
-    f_band, f_full = FeatureTracker(PINHOLE, cfg).track(0.0, img), FeatureTracker(PINHOLE).track(0.0, img)
-    assert len(f_band) == len(f_full) == 150
-
-
 def test_radtan_fast_paths_equal_the_generic_lens_functions():
     """project / project_uv / project_xyz (1-D columns) and the radtan Newton undistortion agree
     with the generic (N, 2) lens code: distort() of the normalised point and a Newton loop on

@@ -26,9 +26,7 @@ keyframes of the sliding window feed the camera update and new tracks get triang
    gives the landmarks the same first observation and skips the full-image corner response
    (about a third of the per-image tracking time) on most frames. camera.redetect_ratio 1.0 with
    camera.redetect_every 1 detects on every frame that misses a feature (as before); see
-   _REDETECT_RATIO. Opt-in camera.detect_strips > 1 computes the Shi-Tomasi corners in horizontal
-   bands (_gftt_strips): the same tracks on all 680 tunnel images, detection 0.88x the time on a
-   machine loaded 4-5x its cores; it processes ~1.5x the pixels, so it can be slower on an idle one.
+   _REDETECT_RATIO.
 
 Everything is deterministic (OpenCV's RANSAC uses a fixed seed; ties are broken by position).
 Stage times in ms are returned with every frame.
@@ -59,7 +57,6 @@ _MIN_RANSAC_POINTS = 8
 # frames (tracking 0.64-0.73x the time, same process). 1.0 / 1 = the former behaviour.
 _REDETECT_RATIO = 0.7              # ordinary frames detect when fewer tracks than this x max_features
 _REDETECT_EVERY = 4                # ... or when this many frames passed since the last detection
-_DETECT_STRIPS = 1                 # Shi-Tomasi response computed in this many horizontal bands
 
 
 def to_gray(image: np.ndarray, encoding: str = "mono8") -> np.ndarray:
@@ -318,10 +315,6 @@ class FeatureTracker:
             resp = np.array([k.response for k in kps])
             order = np.lexsort((pts[:, 0], pts[:, 1], -resp))      # ties broken by position
             return pts[order][: 4 * cap]
-        strips = int(getattr(self.cfg, "detect_strips", _DETECT_STRIPS))
-        if strips > 1:
-            return _gftt_strips(img, mask, cap, float(self.cfg.gftt_quality), float(self.cfg.min_feature_dist_px),
-                                strips)
         c = cv2.goodFeaturesToTrack(img, maxCorners=cap, qualityLevel=float(self.cfg.gftt_quality),
                                     minDistance=float(self.cfg.min_feature_dist_px), mask=mask, blockSize=3)
         return np.zeros((0, 2)) if c is None else c.reshape(-1, 2).astype(np.float64)
@@ -357,53 +350,6 @@ class FeatureTracker:
         parallax = float(np.mean(np.linalg.norm(xy[shared] - kf, axis=1)) * self.camera.focal_px)
         few = shared.size < self.cfg.keyframe_min_tracked_ratio * self._kf_count
         return bool(parallax >= self.cfg.keyframe_parallax_px or few), parallax
-
-
-def _gftt_strips(img: np.ndarray, mask: np.ndarray, cap: int, quality: float, min_dist: float,
-                 strips: int) -> np.ndarray:
-    """Shi-Tomasi corners (K, 2), strongest first, computed in `strips` horizontal bands.
-
-    Meant to return the corners of one cv2.goodFeaturesToTrack call on the whole image (minimum-
-    eigenvalue response, 3x3 non-maximum suppression, quality relative to the strongest corner in
-    the mask, greedy minimum distance, at most `cap`). Why: the full-image response (float images
-    of several MB) falls out of the cache on a busy machine; bands of ~130 rows stay in it. Each
-    band is run with `_band_margin(min_dist)` rows of context above and below, which are candidates
-    too (so the minimum distance and the suppression at the band's edges see the corners beyond
-    them), and keeps the corners in its own rows. The global quality threshold is applied after
-    merging (each band's strongest corner is the maximum response of its mask, so their maximum is
-    the image's); corners under it are weaker than all the kept ones and cannot have removed any.
-    A difference remains only where a chain of minimum-distance suppressions is longer than the
-    margin (8 of 98 tunnel images with random masks, none of the 680 tunnel frames' final tracks)."""
-    h = img.shape[0]
-    edges = np.linspace(0, h, strips + 1).round().astype(int)
-    margin = _band_margin(min_dist)
-    pts, qual = [], []
-    for a, b in zip(edges[:-1], edges[1:]):
-        a0, b0 = max(0, a - margin), min(h, b + margin)
-        m = mask[a0:b0]
-        if not m[a - a0:b - a0].any():
-            continue
-        c, q = cv2.goodFeaturesToTrackWithQuality(img[a0:b0], 2 * cap, quality, min_dist, m,   # margins
-                                                  blockSize=3)                                   # included
-        if c is None or not len(c):
-            continue
-        c = c.reshape(-1, 2).astype(np.float64)
-        c[:, 1] += a0
-        own = (c[:, 1] >= a) & (c[:, 1] < b)
-        pts.append(c[own])
-        qual.append(np.asarray(q, np.float64).ravel()[own])
-    if not pts:
-        return np.zeros((0, 2))
-    pts, qual = np.concatenate(pts), np.concatenate(qual)
-    order = np.argsort(-qual, kind="stable")
-    order = order[qual[order] > quality * qual[order[0]]]          # the whole image's threshold
-    return pts[order[:cap]]
-
-
-def _band_margin(min_dist: float) -> int:
-    """Rows of context of a detection band: two minimum distances plus the 2-row response and
-    1-row suppression footprints."""
-    return int(math.ceil(2.0 * min_dist)) + 4
 
 
 def _select(cand: np.ndarray, cells: np.ndarray, mask: np.ndarray, have: np.ndarray, quota: int,
