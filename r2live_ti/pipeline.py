@@ -177,10 +177,9 @@ def resolve_map_config(dataset: str | Path, cfg: Config, calibration: dict | Non
     """(config with the odometry-map resolution resolved, `MapResolution`) for a recording:
     map.resolution auto measures the first map.auto_probe_scans scans of the recording (from its
     start, whatever `run`'s start_s), see r2live_ti/map/resolution.py."""
-    from .map.resolution import apply_resolution, resolve_map_resolution  # noqa: PLC0415
+    from .map.resolution import apply_resolution, is_auto, resolve_map_resolution  # noqa: PLC0415
 
-    auto = cfg.map.resolution == "auto" and cfg.map.voxel_size_m == type(cfg.map)().voxel_size_m
-    scans = first_scans(dataset, cfg, cfg.map.auto_probe_scans) if auto else []
+    scans = first_scans(dataset, cfg, cfg.map.auto_probe_scans) if is_auto(cfg.map) else []
     res = resolve_map_resolution(cfg, scans, calibration)
     log.info("odometry map: voxel %.3g m, neighbour radius %.3g m, capacity %d voxels (map.resolution %s -> %s: %s)",
              res.voxel_size_m, res.max_knn_dist_m, res.capacity_voxels, res.mode, res.choice, res.reason)

@@ -110,6 +110,12 @@ def model_class(model: str) -> str | None:
     return "fine" if any(name.startswith(d) for d in DENSE_MODELS) else "coarse"
 
 
+def is_auto(map_cfg: MapConfig) -> bool:
+    """Whether the resolution is chosen from the data: map.resolution auto and map.voxel_size_m left
+    at its default (an explicit voxel size is used as given)."""
+    return map_cfg.resolution == "auto" and map_cfg.voxel_size_m == MapConfig().voxel_size_m
+
+
 def resolve_map_resolution(cfg: Config, scans=(), calibration: dict | None = None) -> MapResolution:
     """Choose the odometry-map resolution for `cfg` from the first scans (sensor-frame (N,3) arrays
     or LidarScan records) and the calibration's "lidar" "model". See the module docstring."""
@@ -117,11 +123,10 @@ def resolve_map_resolution(cfg: Config, scans=(), calibration: dict | None = Non
     model = str(lc.model or ((calibration or {}).get("lidar") or {}).get("model", "") or "")
     fixed = dict(voxel_size_m=float(mc.voxel_size_m), max_knn_dist_m=float(lc.max_knn_dist_m),
                  capacity_voxels=int(mc.capacity_voxels), lidar_model=model)
-    if mc.resolution == "fixed":
-        return MapResolution("fixed", "fixed", basis="config", reason="map.resolution: fixed", **fixed)
-    if mc.voxel_size_m != MapConfig().voxel_size_m:
-        return MapResolution("fixed", "fixed", basis="config", **fixed,
-                             reason=f"map.voxel_size_m set to {mc.voxel_size_m:g} m (not the default): used as given")
+    if not is_auto(mc):
+        reason = ("map.resolution: fixed" if mc.resolution == "fixed" else
+                  f"map.voxel_size_m set to {mc.voxel_size_m:g} m (not the default): used as given")
+        return MapResolution("fixed", "fixed", basis="config", reason=reason, **fixed)
     radii = []
     for k, s in enumerate(list(scans)[: mc.auto_probe_scans]):
         r = planar_patch_radius(getattr(s, "points_xyz", s), knn=lc.knn, seed=k)
@@ -151,4 +156,4 @@ def apply_resolution(cfg: Config, res: MapResolution) -> Config:
                    lidar={"max_knn_dist_m": res.max_knn_dist_m})
 
 
-__all__ = ["MapResolution", "planar_patch_radius", "model_class", "resolve_map_resolution", "apply_resolution"]
+__all__ = ["MapResolution", "is_auto", "planar_patch_radius", "model_class", "resolve_map_resolution", "apply_resolution"]
