@@ -7,10 +7,17 @@ Prints a markdown table of ms per call (median / p95 after warm-up) and the spee
 
     python3 benchmarks/bench_kernels.py [--arch cpu|cuda|vulkan] [--sizes 5000 20000 100000]
                                         [--reps 20] [--threads N] [--write docs/benchmarks_kernels.md]
+                                        [--real RECORDING.mcap [--real-s 20] [--real-points 20000]]
 
 The scene is a deterministic synthetic room (tilted walls, 0.3 mm..3 mm noise): a 300k-point map
 (0.5 m voxels, 20 points each) and query scans drawn from the same surfaces at a pose 2 cm / 1 deg
 off the truth. Timings vary +-30 % on shared machines; the load average is printed with them.
+
+`--real` adds a row for a real scan: the estimator runs `--real-s` seconds of the recording
+(defaults, map.resolution resolved as `r2live-mapper run` does), then the next scan is deskewed
+without downsampling and, after the estimator's update and before its map insert, the fused pass
+over `--real-points` of its points is timed at the updated pose against the estimator's map
+(parity: the NumPy reference on a copy of that map).
 """
 from __future__ import annotations
 
@@ -172,6 +179,70 @@ def bench_size(n, maps, cfg, rng, reps, lu, ti):
     return lines
 
 
+def real_scan_case(path: Path, data_s: float, n_points: int):
+    """(estimator's VoxelMap, scan points in I (n, 3) f32, R_GI, p_GI, origin_I, map description):
+    the estimator is fed `data_s` seconds of the recording; the next LiDAR scan is preprocessed
+    without downsampling (every finite point deskewed) and captured, with the pose, right after
+    the estimator's update, before that scan enters the map."""
+    from r2live_ti.config import Config
+    from r2live_ti.estimator import Estimator
+    from r2live_ti.io.sources import open_source
+    from r2live_ti.map import VoxelMap
+    from r2live_ti.map.downsample import VoxelDownsampler
+    from r2live_ti.pipeline import resolve_map_config
+    from r2live_ti.types import LidarScan
+
+    cfg = Config()
+    src = open_source(path, io_config=cfg.io, roles=("imu", "lidar"))
+    cfg, res = resolve_map_config(path, cfg, src.calibration())
+    vmap = VoxelMap(cfg.map, cfg.lidar, backend="taichi")
+    est = Estimator(cfg, src.calibration(), vmap, downsampler=VoxelDownsampler())
+    captured = {}
+    orig_update, orig_ds = est._update, est._downsample
+
+    def capture(pts_I, health):  # the full deskewed scan reaches _update through the patched downsampler
+        orig_update(pts_I, health)                  # the estimator's update of this scan
+        nav = est.fs.nav
+        captured.update(pts=pts_I, R=nav.R_GI.copy(), p=nav.p_GI.copy())
+        raise StopIteration
+    t_first = None
+    for rec in src:  # (the estimator may hold a scan until the IMU covers it: patched until captured)
+        t_first = rec.stamp_ns if t_first is None else t_first
+        if isinstance(rec, LidarScan) and (rec.stamp_ns - t_first) * 1e-9 > data_s:
+            est._update = capture
+            est._downsample = lambda pts, fine, coarse: (np.arange(len(pts)), np.arange(len(pts)))
+        try:
+            est.feed(rec)
+        except StopIteration:
+            break
+    est._update, est._downsample = orig_update, orig_ds
+    if not captured:
+        raise SystemExit(f"--real: {path} has no LiDAR scan after {data_s} s")
+    pts = captured["pts"]
+    sel = np.sort(np.random.default_rng(0).choice(len(pts), min(n_points, len(pts)), replace=False))
+    desc = (f"{path.name} after {data_s:g} s: map {vmap.num_points} points in {vmap.num_voxels} voxels "
+            f"({vmap.params.voxel_size_m:g} m voxels, kNN radius {vmap.params.max_knn_dist_m:g} m; "
+            f"map.resolution {res.mode} -> {res.choice}), scan of {len(pts)} deskewed points")
+    return vmap, np.ascontiguousarray(pts[sel], np.float32), captured["R"], captured["p"], est.p_IL, desc
+
+
+def bench_real(case, reps):
+    from r2live_ti.map import VoxelMap
+
+    vmap, scan, R, p, o, desc = case
+    t_ti = timeit(lambda: vmap.lidar_normal_equations(scan, R, p, origin_I=o), reps)
+    ref = VoxelMap(vmap._impl.map_cfg, vmap._impl.lidar_cfg, backend="numpy")
+    pts = vmap.points()                      # ascending voxels, slots in order: re-inserting keeps
+    ref.insert(pts, p)                       # every point (they are >= insert_min_dist apart)
+    t_np = timeit(lambda: ref.lidar_normal_equations(scan, R, p, origin_I=o), max(3, reps // 8), warmup=1)
+    a, b = vmap.lidar_normal_equations(scan, R, p, origin_I=o), ref.lidar_normal_equations(scan, R, p, origin_I=o)
+    err = max(np.abs(a.A - b.A).max() / np.abs(b.A).max(), np.abs(a.b - b.b).max() / np.abs(b.b).max())
+    same_map = ref.num_points == len(pts)
+    par = (f"count {'=' if a.n_inliers == b.n_inliers else '!='} ({a.n_inliers} inliers), A/b rel {err:.1e}"
+           + ("" if same_map else " (reference map lost points)"))
+    return row("fused pass, real scan", len(scan), t_ti, t_np, "NumPy ref", par), desc
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
@@ -180,6 +251,10 @@ def main(argv=None) -> int:
     ap.add_argument("--map-points", type=int, default=300_000)
     ap.add_argument("--threads", type=int, default=0, help="Taichi CPU threads (0 = all cores)")
     ap.add_argument("--write", type=Path, default=None, help="also write the table to this markdown file")
+    ap.add_argument("--real", type=Path, default=None,
+                    help="also time the fused pass on a real scan of this recording against the estimator's map")
+    ap.add_argument("--real-s", type=float, default=20.0, help="seconds of the recording the estimator runs first")
+    ap.add_argument("--real-points", type=int, default=20000, help="points of the real scan passed")
     args = ap.parse_args(argv)
     used = runtime.init(args.arch, cpu_max_num_threads=args.threads or None)
     import taichi as ti
@@ -204,10 +279,16 @@ def main(argv=None) -> int:
             "Taichi median (wall).", "",
             "| stage | N | Taichi ms | p95 | cpu | busiest | reference | ref ms | p95 | ratio | parity |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    lines = []
+    lines, notes = [], []
+    if args.real is not None:
+        real_line, real_desc = bench_real(real_scan_case(args.real, args.real_s, args.real_points), args.reps)
+        notes.append(f"Real scan: {real_desc}.")
     for n in args.sizes:
         lines += bench_size(n, maps, cfg, rng, args.reps, lu, ti)
         if n == args.sizes[-1]:
+            if args.real is not None:
+                lines += [real_line]
+            lines += [""] + notes if notes else []
             lines += ["", f"Load average at the end: {' / '.join(f'{x:.1f}' for x in os.getloadavg())} (1 / 5 / 15 min)."]
         print("\n".join(head + lines) if n == args.sizes[-1] else f"... {n} done", flush=True)
     if args.write:

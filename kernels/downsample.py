@@ -17,11 +17,14 @@ work runs in parallel. Integer arithmetic makes the result independent of roundi
 
 Storage (owned by r2live_ti.map.downsample.VoxelDownsampler, grown geometrically): per-point
 scratch (N), per-voxel accumulators indexed by a dense voxel id (<= N; small and cache friendly)
-and a hash table key -> id of T = 2^ceil(log2(2N)) slots, all reused between scans.
+and a hash table key -> id of T = 2^ceil(log2(2N)) slots, all reused between scans. They travel as
+two flat arrays (layout: `work_sizes`), and the two output flags as one u8 array: each array
+argument costs Taichi's launch ~5-30 us of Python, and the kernel had 15 of them (select on an
+Avia scan of 19k points: ~10 % less CPU with the 4 arguments and the u8 flags).
 """
 import taichi as ti
 
-from .voxel_hash import nd_f32_2, nd_i32_1, nd_i32_2
+from .voxel_hash import nd_f32_2, nd_i32_1
 
 EMPTY = -1
 FRAC_BITS = 10
@@ -32,6 +35,14 @@ I32_MAX = 2147483647
 
 nd_i64_1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 nd_i64_2 = ti.types.ndarray(dtype=ti.i64, ndim=2)
+nd_u8_2 = ti.types.ndarray(dtype=ti.u8, ndim=2)
+
+
+def work_sizes(cap: int, t_slots: int) -> tuple[int, int]:
+    """Lengths of the i64 and i32 work arrays for `cap` points and a table of `t_slots` slots:
+    i64 = [tab (T) | acc (4 cap) | best (cap) | key (cap) | d2 (cap)],
+    i32 = [tabv (T) | frac (3 cap) | vid (cap) | first (cap) | ctr (2)]."""
+    return t_slots + 7 * cap, t_slots + 5 * cap + 2
 
 
 @ti.func
@@ -53,85 +64,90 @@ def slot_hash(key: ti.i64, tmask: ti.i32) -> ti.i32:
 
 
 @ti.func
-def claim(tab: ti.template(), tabv: ti.template(), tmask: ti.i32, key: ti.i64, ctr: ti.template()) -> ti.i32:
-    """Dense id (0, 1, ... in order of first appearance) of `key`; a new key claims a slot
-    (linear probing) and the next id from ctr[0]. Serial use only."""
+def claim(w64: ti.template(), w32: ti.template(), tmask: ti.i32, key: ti.i64, c_ctr: ti.i32) -> ti.i32:
+    """Dense id (0, 1, ... in order of first appearance) of `key`; a new key claims a slot of the
+    table (w64[0:T] keys, w32[0:T] ids; linear probing) and the next id from the counter
+    w32[c_ctr]. Serial use only."""
     s = slot_hash(key, tmask)
     for _ in range(tmask + 1):
-        if tab[s] == EMPTY or tab[s] == key:
+        if w64[s] == EMPTY or w64[s] == key:
             break
         s = (s + 1) & tmask
-    if tab[s] == EMPTY:
-        tab[s] = key
-        tabv[s] = ctr[0]
-        ctr[0] += 1
-    return tabv[s]
+    if w64[s] == EMPTY:
+        w64[s] = key
+        w32[s] = w32[c_ctr]
+        w32[c_ctr] += 1
+    return w32[s]
 
 
 @ti.kernel
 def downsample(pts: nd_f32_2, n: ti.i32, inv_fine: ti.f64, inv_coarse: ti.f64, fine: ti.i32, coarse: ti.i32,
-               tab: nd_i64_1, tabv: nd_i32_1, tmask: ti.i32, acc: nd_i64_2, best: nd_i64_1, first: nd_i32_1,
-               key: nd_i64_1, frac: nd_i32_2, vid: nd_i32_1, d2: nd_i64_1, ctr: nd_i32_1,
-               keep: nd_i32_1, sub: nd_i32_1, serial: ti.template()):
-    """keep[i] = 1 for the fine representatives (every point when `fine` is 0); sub[i] = 1 for
-    the coarse subset of them (sub = keep when `coarse` is 0). The table (tab, tabv) has tmask + 1
-    >= 2n slots; acc/best/first/key/frac/vid/d2 have >= n rows (indexed by dense voxel id or
-    point). Serial stages visit the points in input order, so "first" means the lowest index
-    and no atomics are needed there. `serial` (compile-time) runs the per-point stages serialized
-    too: one thread and no task hand-offs, the faster choice on a CPU shared with other work.
-    Same result either way."""
+               w64: nd_i64_1, w32: nd_i32_1, tmask: ti.i32, cap: ti.i32, flags: nd_u8_2, serial: ti.template()):
+    """flags (u8, 0 / 1: the host reads them as bool, whose nonzero scan is ~5x faster than an
+    int32 one's) [0, i] = 1 for the fine representatives (every point when `fine` is 0); [1, i] = 1
+    for the coarse subset of them (= flags[0] when `coarse` is 0). The work arrays (`work_sizes`)
+    hold a table of tmask + 1 >= 2n slots and per-point / per-voxel scratch of cap >= n rows.
+    Serial stages visit the points in input order, so "first" means the lowest index and no
+    atomics are needed there. `serial` (compile-time) runs the per-point stages serialized too:
+    one thread and no task hand-offs, the faster choice on a CPU shared with other work. Same
+    result either way."""
+    T = tmask + 1
+    o_acc, o_best, o_key, o_d2 = T, T + 4 * cap, T + 5 * cap, T + 6 * cap          # in w64
+    o_frac, o_vid, o_first, c_ctr = T, T + 3 * cap, T + 4 * cap, T + 5 * cap       # in w32
     ti.loop_config(serialize=serial)
-    for s in range(tmask + 1):  # 0. clear the table
-        tab[s] = EMPTY
+    for s in range(T):  # 0. clear the table
+        w64[s] = EMPTY
     ti.loop_config(serialize=serial)
     for i in range(n):  # 1. fine keys and sub-voxel integer positions
-        key[i] = voxel_key(pts, i, inv_fine)
+        w64[o_key + i] = voxel_key(pts, i, inv_fine)
         for a in ti.static(range(3)):
             u = ti.cast(pts[i, a], ti.f64) * inv_fine
-            frac[i, a] = ti.cast(ti.floor((u - ti.floor(u)) * FRAC_SCALE), ti.i32)
-    ctr[0] = 0
+            w32[o_frac + 3 * i + a] = ti.cast(ti.floor((u - ti.floor(u)) * FRAC_SCALE), ti.i32)
+    w32[c_ctr] = 0
     ti.loop_config(serialize=True)
     for i in range(n):  # 2. dense voxel ids in input order; integer sums and counts per voxel
-        before = ctr[0]
-        v = claim(tab, tabv, tmask, key[i], ctr)
-        if ctr[0] > before:
-            acc[v, 0], acc[v, 1], acc[v, 2], acc[v, 3] = 0, 0, 0, 0
-            best[v] = ti.i64(I64_MAX)
-        vid[i] = v
+        before = w32[c_ctr]
+        v = claim(w64, w32, tmask, w64[o_key + i], c_ctr)
+        if w32[c_ctr] > before:
+            for a in ti.static(range(4)):
+                w64[o_acc + 4 * v + a] = 0
+            w64[o_best + v] = ti.i64(I64_MAX)
+        w32[o_vid + i] = v
         for a in ti.static(range(3)):
-            acc[v, a] += ti.cast(frac[i, a], ti.i64)
-        acc[v, 3] += 1
+            w64[o_acc + 4 * v + a] += ti.cast(w32[o_frac + 3 * i + a], ti.i64)
+        w64[o_acc + 4 * v + 3] += 1
     ti.loop_config(serialize=serial)
     for i in range(n):  # 3. n^2 |f - centroid|^2 per point
-        v = vid[i]
-        c = acc[v, 3]
+        v = w32[o_vid + i]
+        c = w64[o_acc + 4 * v + 3]
         e = ti.i64(0)
         for a in ti.static(range(3)):
-            d = c * ti.cast(frac[i, a], ti.i64) - acc[v, a]
+            d = c * ti.cast(w32[o_frac + 3 * i + a], ti.i64) - w64[o_acc + 4 * v + a]
             e += d * d
-        d2[i] = e
+        w64[o_d2 + i] = e
     ti.loop_config(serialize=True)
     for i in range(n):  # 4. the lowest index reaching the minimum (strict <, ascending i)
-        v = vid[i]
-        if d2[i] < best[v]:
-            best[v] = d2[i]
-            first[v] = i
+        v = w32[o_vid + i]
+        if w64[o_d2 + i] < w64[o_best + v]:
+            w64[o_best + v] = w64[o_d2 + i]
+            w32[o_first + v] = i
     ti.loop_config(serialize=serial)
     for i in range(n):  # 5. fine flags; coarse keys of the kept points
-        keep[i] = 1 if fine == 0 or first[vid[i]] == i else 0
-        sub[i] = keep[i]
-        if coarse != 0 and keep[i] == 1:
-            key[i] = voxel_key(pts, i, inv_coarse)
+        k = 1 if fine == 0 or w32[o_first + w32[o_vid + i]] == i else 0
+        flags[0, i] = ti.cast(k, ti.u8)
+        flags[1, i] = ti.cast(k, ti.u8)
+        if coarse != 0 and k == 1:
+            w64[o_key + i] = voxel_key(pts, i, inv_coarse)
     ti.loop_config(serialize=serial)
-    for s in range(tmask + 1):  # 6. the coarse pass reuses the table
+    for s in range(T):  # 6. the coarse pass reuses the table
         if coarse != 0:
-            tab[s] = EMPTY
+            w64[s] = EMPTY
     ti.loop_config(serialize=True)
     for i in range(n):  # 7. the kept point that creates a coarse id is its voxel's first one
-        if coarse != 0 and keep[i] == 1:
-            before = ctr[0]
-            claim(tab, tabv, tmask, key[i], ctr)
-            sub[i] = 1 if ctr[0] > before else 0
+        if coarse != 0 and flags[0, i] == 1:
+            before = w32[c_ctr]
+            claim(w64, w32, tmask, w64[o_key + i], c_ctr)
+            flags[1, i] = ti.cast(1 if w32[c_ctr] > before else 0, ti.u8)
 
 
 nd_f64_1 = ti.types.ndarray(dtype=ti.f64, ndim=1)

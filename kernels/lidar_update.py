@@ -20,7 +20,8 @@ One kernel launch per ESIKF iteration (`lidar_pass`). Per point p_I (IMU frame, 
 6. Jacobian row (Appendix D, right perturbation): H = [-n^T R_GI [p_I]x, n^T] = [p_I x R^T n, n];
 7. reduction: per chunk of points (one thread each) f64 partial sums of w H^T H (21 unique),
    w H^T e, count, w e^2 and rejection counts; then a parallel-over-entries, ordered sum over the
-   chunks. The result (NSLOT f64) is written into a caller-supplied array: one device round trip.
+   chunks. The result (NSLOT f64) is written into the caller's io array, which also carries the
+   parameters in (and the debug rows out): one device round trip, few launch arguments.
 
 The chunking depends only on the number of points, so results are bitwise repeatable.
 Taichi types a bare float literal as the default f32: every inexact literal here is ti.f64(...).
@@ -48,6 +49,11 @@ R_SQ = 28        # sum w e^2
 R_REJ = 29       # 4 rejection counts: few_neighbours, degenerate, not_planar, gated
 NSLOT = 33
 DBG_LEN = 8      # debug row: reason, e, n (3), d, w, 0
+
+# layout of the pass's one f64 in/out array io (one array argument instead of three: each costs
+# Taichi's launch ~5-30 us of Python): prm (PRM_LEN) | result (NSLOT) | debug rows (M, DBG_LEN)
+IO_RES = PRM_LEN
+IO_DBG = PRM_LEN + NSLOT
 
 TRI = tuple((i, j) for i in range(6) for j in range(i, 6))
 _TWO_PI_3 = 2.0 * math.pi / 3.0
@@ -207,23 +213,24 @@ def load_pose(prm: ti.template()):
 
 
 @ti.func
-def reduce_partials(partial: ti.template(), result: ti.template(), n_chunks: ti.i32):
-    for s in range(NSLOT):  # ordered sum over chunks: deterministic
+def reduce_partials(partial: ti.template(), out: ti.template(), off: ti.template(), n_chunks: ti.i32):
+    for s in range(NSLOT):  # ordered sum over chunks: deterministic; result s -> out[off + s]
         tot = ti.f64(0.0)
         for c in range(n_chunks):
             tot += partial[c, s]
-        result[s] = tot
+        out[off + s] = tot
 
 
 @ti.kernel
 def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
-               points: nd_f32_2, prm: nd_f64_1, partial: nd_f64_2, result: nd_f64_1, dbg: nd_f64_2,
+               points: nd_f32_2, io: nd_f64_1, partial: nd_f64_2,
                tmask: ti.i32, n_slots: ti.i32, n_chunks: ti.i32, chunk: ti.i32,
                K: ti.template(), NB: ti.template(), DEBUG: ti.template()):
-    """The fused pass over points (M, 3) at the pose in prm; sums into result (NSLOT,)."""
+    """The fused pass over points (M, 3) at the pose in io[:PRM_LEN]; sums into io[IO_RES:IO_DBG]
+    and, with DEBUG, one row per point into io[IO_DBG:] (io layout above)."""
     m = points.shape[0]
-    R, t, o = load_pose(prm)
-    vox = prm[P_VOXEL]
+    R, t, o = load_pose(io)
+    vox = io[P_VOXEL]
     ti.loop_config(block_dim=1)
     for c in range(n_chunks):
         acc = ti.Vector.zero(ti.f64, NSLOT)
@@ -244,11 +251,11 @@ def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
                     ck = ti.Vector([kx, ky, kz], ti.i32)
                     have = 1
                 bd, bi = knn7_cached(pcount, ppts, pk, n_slots, vox, pG[0], pG[1], pG[2], kx, ky, kz,
-                                     prm[P_MAXD2], K)
+                                     io[P_MAXD2], K)
             else:
                 bd, bi = knn_topk(tab, pcount, ppts, tmask, n_slots, vox, pG[0], pG[1], pG[2],
-                                  prm[P_MAXD2], K, NB)
-            reason, H, e, w, n, d = point_row(ppts, prm, pI, pG, bd, bi, R, t, o, K)
+                                  io[P_MAXD2], K, NB)
+            reason, H, e, w, n, d = point_row(ppts, io, pI, pG, bd, bi, R, t, o, K)
             if reason == 0:
                 for s in ti.static(range(21)):                          # 7. reduction
                     acc[R_A + s] += w * H[TRI[s][0]] * H[TRI[s][1]]
@@ -261,13 +268,14 @@ def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
                     if reason == r:
                         acc[R_REJ + r - 1] += 1.0
             if ti.static(DEBUG):
-                dbg[i, 0], dbg[i, 1], dbg[i, 5], dbg[i, 6] = ti.f64(reason), e, d, w
-                dbg[i, 2], dbg[i, 3], dbg[i, 4] = n[0], n[1], n[2]
+                r0 = IO_DBG + i * DBG_LEN
+                io[r0], io[r0 + 1], io[r0 + 5], io[r0 + 6] = ti.f64(reason), e, d, w
+                io[r0 + 2], io[r0 + 3], io[r0 + 4] = n[0], n[1], n[2]
         for s in ti.static(range(R_B)):  # (two static loops: Taichi warns above 32 unrolled)
             partial[c, s] = acc[s]
         for s in ti.static(range(R_B, NSLOT)):
             partial[c, s] = acc[s]
-    reduce_partials(partial, result, n_chunks)
+    reduce_partials(partial, io, IO_RES, n_chunks)
 
 
 @ti.kernel
@@ -314,4 +322,4 @@ def reduce_rows(H: nd_f64_2, e: nd_f64_1, w: nd_f64_1, partial: nd_f64_2, result
             partial[c, s] = acc[s]
         for s in ti.static(range(R_B, NSLOT)):
             partial[c, s] = acc[s]
-    reduce_partials(partial, result, n_chunks)
+    reduce_partials(partial, result, 0, n_chunks)

@@ -54,17 +54,11 @@ class VoxelDownsampler:
 
     def _reserve(self, n: int) -> None:
         ti = self._ti
-        if n > self._cap:
-            cap = max(1024, _next_pow2(n))
-            self._key, self._d2, self._best = (ti.ndarray(ti.i64, (cap,)) for _ in range(3))
-            self._frac, self._acc = ti.ndarray(ti.i32, (cap, 3)), ti.ndarray(ti.i64, (cap, 4))
-            self._vid, self._first = ti.ndarray(ti.i32, (cap,)), ti.ndarray(ti.i32, (cap,))
-            self._ctr = ti.ndarray(ti.i32, (2,))
-            self._cap = cap
-        t = _next_pow2(2 * n)
-        if t > self._tcap:
-            self._tab, self._tabv = ti.ndarray(ti.i64, (t,)), ti.ndarray(ti.i32, (t,))
-            self._tcap = t
+        cap, t = max(self._cap, max(1024, _next_pow2(n))), max(self._tcap, _next_pow2(2 * n))
+        if cap > self._cap or t > self._tcap:
+            n64, n32 = self._k.work_sizes(cap, t)
+            self._w64, self._w32 = ti.ndarray(ti.i64, (n64,)), ti.ndarray(ti.i32, (n32,))
+            self._cap, self._tcap = cap, t
 
     def select(self, points: np.ndarray, fine_m: float, coarse_m: float) -> tuple[np.ndarray, np.ndarray]:
         """(keep, sub) as described in the module docstring; fine_m / coarse_m <= 0 switch a level off."""
@@ -76,13 +70,12 @@ class VoxelDownsampler:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         self._reserve(n)
         fine, coarse = float(fine_m) > 0.0, float(coarse_m) > 0.0
-        keep_flags, sub_flags = np.empty(n, np.int32), np.empty(n, np.int32)
+        flags = np.empty((2, n), np.uint8)   # keep, coarse subset (0 / 1)
         self._k.downsample(pts, n, 1.0 / float(fine_m) if fine else 1.0, 1.0 / float(coarse_m) if coarse else 1.0,
-                           int(fine), int(coarse), self._tab, self._tabv, _next_pow2(2 * n) - 1, self._acc,
-                           self._best, self._first, self._key, self._frac, self._vid, self._d2, self._ctr,
-                           keep_flags, sub_flags, self.serial)
-        keep = np.flatnonzero(keep_flags)
-        return keep, np.flatnonzero(sub_flags[keep])
+                           int(fine), int(coarse), self._w64, self._w32, _next_pow2(2 * n) - 1, self._cap, flags,
+                           self.serial)
+        keep = np.flatnonzero(flags[0].view(bool))
+        return keep, np.flatnonzero(flags[1].view(bool).take(keep))
 
     def deskew(self, points_I: np.ndarray, t_points_s: np.ndarray, t0_s: np.ndarray, table: np.ndarray) -> np.ndarray:
         """Deskew kernel: points (N,3) m in I at their times t_points_s (s) -> (N,3) f64 in I at

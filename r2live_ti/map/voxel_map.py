@@ -171,9 +171,7 @@ class TaichiVoxelMap:
                                                   ti.ndarray(i32, (C,)))
         self._partial = ti.ndarray(f64, (64, self._lu.NSLOT))
         self._ctr = np.zeros(self._vh.CTR_LEN, np.int32)
-        self._prm = np.zeros(self._lu.PRM_LEN)
-        self._result = np.zeros(self._lu.NSLOT)
-        self._dummy_dbg = np.zeros((1, self._lu.DBG_LEN))
+        self._io = np.zeros(self._lu.IO_DBG)  # parameters in, result out (kernels/lidar_update.py IO_*)
         self._order_cache = None
         self.stats = {"syncs": 0, "evictions": 0, "evicted_voxels": 0, "rebuilds": 0, "inserted": 0,
                       "dropped_full": 0, "dropped_invalid": 0, "load_factor": 0.0, "tombstones": 0,
@@ -311,8 +309,9 @@ class TaichiVoxelMap:
             self._partial = self._ti.ndarray(self._ti.f64, (_next_pow2(n_chunks), self._lu.NSLOT))
         return n_chunks, chunk
 
-    def _fill_prm(self, R: np.ndarray, t: np.ndarray, o: np.ndarray, prm: UpdateParams) -> np.ndarray:
-        lu, a = self._lu, self._prm
+    def _fill_prm(self, a: np.ndarray, R: np.ndarray, t: np.ndarray, o: np.ndarray, prm: UpdateParams) -> np.ndarray:
+        """The pass parameters (kernels/lidar_update.py P_*) written into a[:PRM_LEN]; returns a."""
+        lu = self._lu
         a[lu.P_R:lu.P_R + 9], a[lu.P_T:lu.P_T + 3], a[lu.P_O:lu.P_O + 3] = R.ravel(), t, o
         a[lu.P_VOXEL], a[lu.P_MAXD2], a[lu.P_PLANE] = prm.voxel_size_m, prm.max_knn_dist_m ** 2, prm.plane_max_dist_m
         a[lu.P_MINRATIO], a[lu.P_MAXRATIO] = prm.min_eig_ratio, prm.max_eig_ratio
@@ -337,13 +336,13 @@ class TaichiVoxelMap:
             return empty_normal_equations(0)
         n_chunks, chunk = self._chunks(m)
         sorted_pts, perm = self._voxel_order(pts, R, t)
-        dbg = np.full((m, lu.DBG_LEN), np.nan) if debug else self._dummy_dbg
-        lu.lidar_pass(*self._table(), self._pcount, self._ppts, sorted_pts, self._fill_prm(R, t, o, prm),
-                      self._partial, self._result, dbg, self._tmask, self.n_slots, n_chunks, chunk,
-                      prm.k, prm.neighbours, bool(debug))
+        io = self._io if not debug else np.full(lu.IO_DBG + m * lu.DBG_LEN, np.nan)
+        lu.lidar_pass(*self._table(), self._pcount, self._ppts, sorted_pts, self._fill_prm(io, R, t, o, prm),
+                      self._partial, self._tmask, self.n_slots, n_chunks, chunk, prm.k, prm.neighbours, bool(debug))
         self._sync()
-        out = unpack_result(self._result, m)
+        out = unpack_result(io[lu.IO_RES:lu.IO_DBG], m)
         if debug:
+            dbg = io[lu.IO_DBG:].reshape(m, lu.DBG_LEN)
             back = np.empty_like(dbg)
             back[perm] = dbg                      # rows back in the caller's point order
             reason = back[:, 0].astype(np.int32)
