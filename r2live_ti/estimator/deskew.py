@@ -1,8 +1,8 @@
 """Scan preprocessing: per-point motion compensation (deskew) and voxel downsampling (NumPy).
 
 Deskew (R2LIVE Section IV-B, "compensated by IMU back propagation"): the IMU poses of every
-propagation step inside the sweep are kept (`ImuStep`: start pose, held body rate and world
-acceleration). A point measured at time t_j inside step k was seen from the pose
+propagation step inside the sweep are kept (`StepBatch`, or a list of `ImuStep`: start pose, held
+body rate and world acceleration). A point measured at time t_j inside step k was seen from the pose
 
     R_j = R_k Exp(w_k tau),   p_j = p_k + v_k tau + 1/2 a_k tau^2,   tau = t_j - t0_k,
 
@@ -23,7 +23,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .imu import ImuStep
+from .imu import ImuStep, StepBatch
 
 __all__ = ["deskew_points", "deskew_table", "rotate_vectors", "voxel_downsample_indices", "voxel_first_indices", "downsample_select",
            "cap_indices", "transform_points"]
@@ -59,7 +59,7 @@ def transform_points(R: np.ndarray, p: np.ndarray, pts: np.ndarray) -> np.ndarra
     return np.asarray(pts, np.float64) @ np.asarray(R, np.float64).T + np.asarray(p, np.float64)
 
 
-def deskew_points(points_I: np.ndarray, t_points_s: np.ndarray, steps: Sequence[ImuStep],
+def deskew_points(points_I: np.ndarray, t_points_s: np.ndarray, steps: StepBatch | Sequence[ImuStep],
                   R_end: np.ndarray, p_end: np.ndarray) -> np.ndarray:
     """Move points (IMU frame at their own times, metres) into the IMU frame at the scan end.
 
@@ -83,20 +83,22 @@ def deskew_points(points_I: np.ndarray, t_points_s: np.ndarray, steps: Sequence[
     return out
 
 
-def deskew_table(steps: Sequence[ImuStep], R_end: np.ndarray, p_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def deskew_table(steps: StepBatch | Sequence[ImuStep], R_end: np.ndarray,
+                 p_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per step k, in the scan-end frame: (t0 (K,) s, table (K, 21) f64) with the columns
     [M_k = R_end^T R_k row-major (9), w_k (3), R_end^T (p_k - p_end) (3), R_end^T v_k (3),
     R_end^T a_k / 2 (3)]. The deskew of a point at time t in step k, tau = t - t0_k, is then
     M_k Exp(w_k tau) x + c_p + c_v tau + c_a tau^2 (used by the NumPy path and the kernel)."""
-    K = len(steps)
+    b = StepBatch.from_steps(steps)
+    K = len(b)
     R_endT = np.asarray(R_end, np.float64).T
     per = np.empty((K, 21))
-    per[:, 0:9] = np.einsum("ij,kjl->kil", R_endT, np.stack([s.R_GI for s in steps])).reshape(K, 9)
-    per[:, 9:12] = np.stack([s.w_I for s in steps])
-    per[:, 12:15] = (np.stack([s.p_GI for s in steps]) - np.asarray(p_end, np.float64)) @ R_endT.T
-    per[:, 15:18] = np.stack([s.v_G for s in steps]) @ R_endT.T
-    per[:, 18:21] = (0.5 * np.stack([s.a_G for s in steps])) @ R_endT.T
-    return np.array([s.t0_s for s in steps], np.float64), per
+    per[:, 0:9] = np.matmul(R_endT, b.R_GI).reshape(K, 9)
+    per[:, 9:12] = b.w_I
+    per[:, 12:15] = (b.p_GI - np.asarray(p_end, np.float64)) @ R_endT.T
+    per[:, 15:18] = b.v_G @ R_endT.T
+    per[:, 18:21] = (0.5 * b.a_G) @ R_endT.T
+    return np.array(b.t0_s, np.float64), per
 
 
 FRAC_SCALE = 1024  # sub-voxel integer resolution of the centroid test (1/1024 voxel)

@@ -10,7 +10,9 @@ start of its sweep; it is buffered and processed when the first IMU sample stamp
 the scan's END (`LidarScan.end_stamp_ns`) arrives: the state is propagated to the scan end (the
 input interpolated between the two IMU samples that bound it), the scan is deskewed to that time,
 the iterated update runs, the scan is inserted into the map at the updated pose, and only then
-does IMU propagation continue. `finish()` processes scans still waiting at the end of the data
+does IMU propagation continue. (Consumed IMU samples are queued and propagated in one batch,
+imu.ImuPropagator.push / flush, when a scan or image needs the state, when `state` /
+`covariance` / `pose_covariance` are read, and at `finish`: the same result as per sample.) `finish()` processes scans still waiting at the end of the data
 when the missing IMU span is shorter than imu.max_gap_s (holding the last sample). With a camera
 handler registered with `max_delay_s > 0`, IMU samples are consumed only once they are that much
 older than the newest sample, so images stamped late can still be fused in order.
@@ -47,7 +49,7 @@ from ..types import CameraFrame, ImuSample, LidarScan
 from .deskew import cap_indices, deskew_points, deskew_table, downsample_select, transform_points
 from .esikf import ObservedSubspaceModel, UpdateResult, iterated_update
 from .gravity import GravityAligner
-from .imu import ImuPropagator, ImuStep, StaticInit, StaticInitializer
+from .imu import ImuPropagator, StaticInit, StaticInitializer, StepBatch
 from .models.lidar_plane import LidarPlaneModel
 from .state import POSE_NAMES, FilterState, NavState, indices, initial_covariance
 
@@ -172,7 +174,8 @@ class Estimator:
         self._camera = None  # camera handler (see set_camera_handler)
         self._lag_ns = 0
         self._imu_q: deque[ImuSample] = deque()
-        self._steps: deque = deque(maxlen=int(2.0 * self.imu_cfg.rate_hz) + 64)
+        self._steps: list[StepBatch] = []   # the propagation steps since the last scan (deskew), in order
+        self._steps_max = int(2.0 * self.imu_cfg.rate_hz) + 64   # at most this many are kept
         self._subs: list[Callable] = []
         self._map_built = False
         self._last_imu_ns: int | None = None
@@ -199,18 +202,19 @@ class Estimator:
 
     @property
     def state(self) -> NavState | None:
-        """Current navigation state (None before initialisation)."""
-        return None if self.fs is None else self.fs.nav
+        """Current navigation state, propagated to the last consumed IMU sample (None before
+        initialisation)."""
+        return None if self.fs is None else self._flush().nav
 
     @property
     def covariance(self) -> np.ndarray | None:
         """Copy of the 21x21 error-state covariance (state.LAYOUT order)."""
-        return None if self.fs is None else np.array(self.fs.P)
+        return None if self.fs is None else np.array(self._flush().P)
 
     @property
     def pose_covariance(self) -> np.ndarray | None:
         """6x6 covariance of [dr_GI, dp_GI] (rad, m; right perturbation) for NEES."""
-        return None if self.fs is None else self.fs.marginal(POSE_NAMES)
+        return None if self.fs is None else self._flush().marginal(POSE_NAMES)
 
     def initialize(self, nav: NavState, P: np.ndarray | None = None, *, stamp_ns: int | None = None) -> None:
         """Start the filter from a given state instead of the static initialiser.
@@ -291,7 +295,7 @@ class Estimator:
             self._input_pending = t <= self.fs.nav.t_s
             if self._input_pending:
                 return
-        if t <= self.fs.nav.t_s:
+        if t <= self.prop.time_s(self.fs):     # the filter time once the queued samples are applied
             self.prop.counters.out_of_order += 1
             return
         self.prop.counters.samples += 1
@@ -300,10 +304,23 @@ class Estimator:
         if self._camera is not None and hasattr(self._camera, "on_imu"):
             self._camera.on_imu(t, s)    # every consumed sample, after the work stamped before it
         t0 = time.perf_counter()
-        self._steps.extend(self.prop.propagate_to(self.fs, t, s.gyro_rad_s, s.accel_m_s2))
+        # queued only: propagated in one batch when a job or an accessor needs the state (_flush)
+        self.prop.push(self.fs, t, s.gyro_rad_s, s.accel_m_s2)
         self._prop_ms += (time.perf_counter() - t0) * 1e3
         self._gap_since_frame |= self.prop.take_gap_flag()
         self._last_imu_ns = s.stamp_ns
+
+    def _flush(self) -> FilterState:
+        """Apply the queued IMU samples to the filter (one batch, eq. 5 and 7); keep their steps for
+        deskew. Returns the up-to-date FilterState."""
+        if self.prop.pending:
+            t0 = time.perf_counter()
+            batch = self.prop.flush(self.fs)
+            self._steps.append(batch)
+            if sum(len(b) for b in self._steps) > 2 * self._steps_max:   # e.g. a LiDAR blackout
+                self._steps = [StepBatch.concat(self._steps).tail(self._steps_max)]
+            self._prop_ms += (time.perf_counter() - t0) * 1e3
+        return self.fs
 
     def feed_lidar(self, scan: LidarScan) -> None:
         """One LiDAR sweep (LiDAR frame, per-point offsets); processed once IMU reaches its end."""
@@ -315,7 +332,7 @@ class Estimator:
         if scan.num_points == 0:
             self.counters.scans_empty += 1
             return
-        if self._t(scan.end_stamp_ns) <= self.fs.nav.t_s:
+        if self._t(scan.end_stamp_ns) <= self.prop.time_s(self.fs):
             self.counters.scans_late += 1
             log.warning("scan at %d ns ends before the filter time; skipped (feed records in stamp order)",
                         scan.stamp_ns)
@@ -346,7 +363,7 @@ class Estimator:
             self.counters.images_ignored += 1
             return
         stamp = int(self._camera.image_stamp_ns(frame))
-        if self._t(stamp) <= self.fs.nav.t_s:
+        if self._t(stamp) <= self.prop.time_s(self.fs):
             self.counters.images_late += 1
             return
         self._push(stamp, "camera", frame)
@@ -358,7 +375,7 @@ class Estimator:
             self._consume_imu(self._imu_q.popleft())
         while self._pending and self.fs is not None:
             stamp = self._pending[0][0]
-            if self._t(stamp) - self.fs.nav.t_s > self.imu_cfg.max_gap_s:
+            if self._t(stamp) - self.prop.time_s(self.fs) > self.imu_cfg.max_gap_s:
                 heapq.heappop(self._pending)
                 self.counters.scans_dropped_at_end += 1
                 continue
@@ -366,6 +383,8 @@ class Estimator:
             self._process_pending(self._t(stamp), ImuSample(stamp, g, a))
         self.counters.scans_dropped_at_end += len(self._pending)
         self._pending.clear()
+        if self.fs is not None:
+            self._flush()
         if self._camera is not None and hasattr(self._camera, "finish"):
             self._camera.finish(self.fs)   # e.g. drain the sliding-window worker (vio.CameraUpdateHandler)
 
@@ -429,9 +448,10 @@ class Estimator:
         stamp, _, kind, rec = heapq.heappop(self._pending)
         t_job = self._t(stamp)
         t0 = time.perf_counter()
-        g, a = self.prop.input_at(t_job, self.fs.nav.t_s, t_next, s_next.gyro_rad_s, s_next.accel_m_s2)
-        self._steps.extend(self.prop.propagate_to(self.fs, t_job, g, a))
+        g, a = self.prop.input_at(t_job, self.prop.time_s(self.fs), t_next, s_next.gyro_rad_s, s_next.accel_m_s2)
+        self.prop.push(self.fs, t_job, g, a)
         self._prop_ms += (time.perf_counter() - t0) * 1e3
+        self._flush()                             # the queued samples and the step to t_job, one batch
         self._gap_since_frame |= self.prop.take_gap_flag()
         if kind == "lidar":
             self._process_scan(rec, t_job)
@@ -457,10 +477,7 @@ class Estimator:
         if not self._steps or (new.R_GI is old.R_GI and new.p_GI is old.p_GI):
             return
         dR = new.R_GI @ old.R_GI.T
-        steps = [ImuStep(st.t0_s, st.dt_s, dR @ st.R_GI, dR @ (st.p_GI - old.p_GI) + new.p_GI, dR @ st.v_G,
-                         st.w_I, dR @ st.a_G) for st in self._steps]
-        self._steps.clear()
-        self._steps.extend(steps)
+        self._steps = [b.rebased(dR, old.p_GI, new.p_GI) for b in self._steps]
 
     # ---- one scan ------------------------------------------------------------------------------
     def _process_scan(self, scan: LidarScan, t_end: float) -> None:
@@ -473,11 +490,12 @@ class Estimator:
         tm["preprocess"] = (t1 - t_start) * 1e3
         # 2. deskew to the scan end
         nav = self.fs.nav
-        if self.cfg.lidar.deskew and self._deskew_kernel is not None and self._steps and pts_I.shape[0]:
-            pts_I = self._deskew_kernel(pts_I, t_pts, *deskew_table(list(self._steps), nav.R_GI, nav.p_GI))
+        steps = StepBatch.concat(self._steps).tail(self._steps_max) if self._steps else StepBatch.from_steps([])
+        if self.cfg.lidar.deskew and self._deskew_kernel is not None and len(steps) and pts_I.shape[0]:
+            pts_I = self._deskew_kernel(pts_I, t_pts, *deskew_table(steps, nav.R_GI, nav.p_GI))
         elif self.cfg.lidar.deskew:
-            pts_I = deskew_points(pts_I, t_pts, list(self._steps), nav.R_GI, nav.p_GI)
-        self._steps.clear()
+            pts_I = deskew_points(pts_I, t_pts, steps, nav.R_GI, nav.p_GI)
+        self._steps = []
         t2 = time.perf_counter()
         tm["deskew"] = (t2 - t1) * 1e3
         health = {"n_points_raw": scan.num_points, "n_points": int(upd.size), "n_points_map": int(pts_I.shape[0]),
@@ -505,8 +523,9 @@ class Estimator:
         lc = self.cfg.lidar
         p_L = scan.points_xyz[::lc.point_stride]
         dt = scan.time_offset_s[::lc.point_stride]
-        # (whole-array isfinite first: NumPy's (N, 3) row reduction costs ~0.5 ms per scan)
-        all_ok = bool(np.isfinite(p_L).all() and np.isfinite(dt).all())
+        # (one sum per array first: a sum is finite only when every term is, and it needs no (N, 3)
+        # bool temporary; a finite scan whose sum overflows only takes the exact per-point test)
+        all_ok = bool(np.isfinite(np.add.reduce(p_L, axis=None)) and np.isfinite(np.add.reduce(dt)))
         if not all_ok:
             fin = np.isfinite(p_L)
             ok = fin[:, 0] & fin[:, 1] & fin[:, 2] & np.isfinite(dt)

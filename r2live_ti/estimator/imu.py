@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import ImuConfig
-from ..errors import InitializationError
+from ..errors import EstimatorError, InitializationError
 from .state import DIM, LAYOUT, FilterState, NavState
 
 log = logging.getLogger(__name__)
@@ -188,6 +188,209 @@ class ImuStep:
     a_G: np.ndarray
 
 
+@dataclass(frozen=True, eq=False)
+class StepBatch:
+    """K consecutive propagation intervals as arrays: the batch form of a list of `ImuStep`
+    (row k is step k, same meaning and units): t0_s, dt_s (K,) s; R_GI (K,3,3), p_GI (K,3) m,
+    v_G (K,3) m/s at each step's start; w_I (K,3) rad/s and a_G (K,3) m/s^2 held over it."""
+
+    t0_s: np.ndarray
+    dt_s: np.ndarray
+    R_GI: np.ndarray
+    p_GI: np.ndarray
+    v_G: np.ndarray
+    w_I: np.ndarray
+    a_G: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t0_s.shape[0])
+
+    @classmethod
+    def from_steps(cls, steps) -> "StepBatch":
+        """From a sequence of ImuStep (or a StepBatch, returned as is)."""
+        if isinstance(steps, StepBatch):
+            return steps
+        steps = list(steps)
+        if not steps:
+            return cls(*(np.zeros((0,) + s) for s in ((), (), (3, 3), (3,), (3,), (3,), (3,))))
+        return cls(np.array([s.t0_s for s in steps], np.float64), np.array([s.dt_s for s in steps], np.float64),
+                   *(np.stack([getattr(s, n) for s in steps]) for n in ("R_GI", "p_GI", "v_G", "w_I", "a_G")))
+
+    @classmethod
+    def concat(cls, batches) -> "StepBatch":
+        """The batches one after the other (one batch: returned as is)."""
+        batches = list(batches)
+        if len(batches) == 1:
+            return batches[0]
+        return cls(*(np.concatenate([getattr(b, n) for b in batches]) for n in _BATCH_FIELDS))
+
+    def tail(self, n: int) -> "StepBatch":
+        """The last n steps (all of them when there are fewer)."""
+        if len(self) <= n:
+            return self
+        return StepBatch(*(getattr(self, f)[len(self) - n:] for f in _BATCH_FIELDS))
+
+    def rebased(self, dR: np.ndarray, p_old: np.ndarray, p_new: np.ndarray) -> "StepBatch":
+        """The rigid correction x -> dR (x - p_old) + p_new (in G) applied to every step."""
+        return StepBatch(self.t0_s, self.dt_s, np.matmul(dR, self.R_GI), (self.p_GI - p_old) @ dR.T + p_new,
+                         self.v_G @ dR.T, self.w_I, self.a_G @ dR.T)
+
+    def steps(self) -> list[ImuStep]:
+        """The same steps as ImuStep records."""
+        return [ImuStep(float(self.t0_s[k]), float(self.dt_s[k]), self.R_GI[k], self.p_GI[k], self.v_G[k],
+                        self.w_I[k], self.a_G[k]) for k in range(len(self))]
+
+
+_BATCH_FIELDS = ("t0_s", "dt_s", "R_GI", "p_GI", "v_G", "w_I", "a_G")
+
+
+# ---- batch propagation: `ImuPropagator.step` for K steps at once --------------------------------
+#
+# Mean (eq. 5): the attitudes R_k = R_0 M_k, M_k the log-depth prefix product of the Exp(w_l dt_l)
+# (M_0 = I), then a_G, and v, p by cumulative sums. Covariance (eq. 7): with the rotation error
+# taken in the frame of R_0, rho = M_k dr, the step map becomes unit lower-triangular, because
+# M_(k+1) Exp(-w dt) = M_k and -R_k [E a]x E^T dt dr = -dt R_0 [f]x rho with f = M_k E a:
+#
+#     rho+ = rho + Gam (db_g + n_g),                    Gam = -dt M_(k+1) J_r(w dt)
+#     dv+  = dv + Lam rho + v_g (db_g + n_g) + v_a (db_a + n_a),          Lam = -dt R_0 [f]x
+#     dp+  = dp + dt dv + dt/2 (Lam rho + v_g (db_g + n_g) + v_a (db_a + n_a))
+#
+# (v_g, v_a the blocks of `step`). The product of the step maps from step m to the end is then
+# closed form: rho -> rho, dv += Vrho_m rho, dp += Prho_m rho + tau_m dv with the suffix sums
+# Vrho_m = sum_(l>=m) Lam_l, Prho_m = sum_(l>=m) (dt_l/2 + tau_(l+1)) Lam_l, tau_m = sum_(l>=m) dt_l.
+# So P_K = Phi P Phi^T + sum_k W_k diag(q_k) W_k^T needs no sequential matrix products; at the
+# end dr = M_K^T rho (M_0 = I: no change of coordinates at the start, nor any use of R_0^T R_0 = I).
+
+# [r]x flattened row-major = r @ _SKEW_MAP
+_SKEW_MAP = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                      [0, -1, 0, 1, 0, 0, 0, 0, 0]], np.float64)
+_Y = np.r_[0:6, 12:15]          # the error-state rows of [dr, dp, dv] (the 9 that F_dx changes)
+
+
+def _skew_batch(v: np.ndarray) -> np.ndarray:
+    """[v_k]x for (K,3) -> (K,3,3)."""
+    return (v @ _SKEW_MAP).reshape(-1, 3, 3)
+
+
+def _half_coefficients(t2: float) -> tuple[float, ...]:
+    """(I, K, K^2) coefficients of Exp(r/2) then J_r(r/2) for |r|^2 = t2 (`_so3_series` of |r/2|).
+    Python floats: for the ~20 steps of a scan cheaper than a dozen NumPy calls on cold caches."""
+    A, B, C = _so3_series(0.25 * t2)
+    cE, cJ = 0.25 * B, 0.25 * C
+    return 1.0 - cE * t2, 0.5 * A, cE, 1.0 - cJ * t2, -0.5 * B, cJ
+
+
+def _exp_jr_batch(r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(Exp(r/2), J_r(r/2), Exp(r), J_r(r)), each (K,3,3), for (K,3) rotation vectors: the batch form
+    of `_exp_jr_half_full`. The half-angle pair is a I + b K + c K^2 (K = [r]x, K^2 = r r^T - |r|^2 I);
+    then Exp(r) = Exp(r/2)^2 and J_r(r) = (I + Exp(-r/2)) J_r(r/2) / 2 (split the integral
+    J_r(r) = int_0^1 Exp(-s r) ds at s = 1/2)."""
+    n = r.shape[0]
+    basis = np.empty((n, 3, 3, 3))                              # [I, K, r r^T] per row
+    basis[:, 0] = _I3
+    np.matmul(r, _SKEW_MAP, out=basis[:, 1].reshape(n, 9))
+    np.multiply(r[:, :, None], r[:, None, :], out=basis[:, 2])
+    t2 = basis[:, 2].reshape(n, 9)[:, ::4].sum(axis=1)          # trace of r r^T = |r|^2
+    coef = np.array([_half_coefficients(x) for x in t2.tolist()]).reshape(n, 2, 3)
+    EJ = np.matmul(coef, basis.reshape(n, 3, 9)).reshape(n, 2, 3, 3)
+    E, Jh = EJ[:, 0], EJ[:, 1]
+    Jw = np.matmul(E.transpose(0, 2, 1), Jh)
+    Jw += Jh
+    Jw *= 0.5
+    return E, Jh, np.matmul(E, E), Jw
+
+
+def _step_inputs(t: np.ndarray, U: np.ndarray, Ue: np.ndarray, max_gap_s: float, rate_hz: float):
+    """Per-step (t0 (K,), dt (K,), [gyro, accel] (K,6)) from the targets t[0..n] (t[0] the state's
+    time) with the inputs U (n+1, 6) from which each interval starts and Ue (n, 6) at which it
+    ends (U[1:] but where a target's input was replaced): the rule of
+    `ImuPropagator.propagate_to`, i.e. one step with the mean of the bounding inputs per interval,
+    or, for an interval longer than max_gap_s, ceil(dt rate_hz) sub-steps holding the earlier input."""
+    dt = np.diff(t)
+    gap = dt > max_gap_s
+    um = U[:-1] + Ue
+    um *= 0.5
+    if not gap.any():
+        return t[:-1], dt, um
+    n = np.where(gap, np.maximum(1, np.ceil(dt * rate_hz)), 1).astype(np.int64)
+    um[gap] = U[:-1][gap]
+    sub = np.repeat(dt / n, n)
+    j = np.arange(sub.size) - np.repeat(np.cumsum(n) - n, n)       # index within the interval
+    return np.repeat(t[:-1], n) + j * sub, sub, np.repeat(um, n, axis=0)
+
+
+def _rotation_chain(R0: np.ndarray, Ew: np.ndarray) -> np.ndarray:
+    """(K+1,3,3) attitudes R_0 = R0, R_(k+1) = R_k Exp(w_k dt_k) (eq. 5), as a log-depth inclusive
+    prefix product (Hillis-Steele: ceil(log2(K+1)) batched products instead of K)."""
+    R = np.concatenate((R0[None], Ew))
+    s = 1
+    while s < R.shape[0]:
+        R[s:] = np.matmul(R[:-s], R[s:])
+        s *= 2
+    return R
+
+
+def _mean_batch(nav: NavState, R: np.ndarray, E: np.ndarray, a: np.ndarray, dt: np.ndarray, g_G: np.ndarray):
+    """eq. (5) over K steps given the attitudes R (K+1,3,3): (RE = R_k E_k, a_G (K,3), start
+    positions p and velocities v (K+1,3))."""
+    K = dt.shape[0]
+    RE = np.matmul(R[:K], E)
+    a_G = np.matmul(RE, a[:, :, None])[:, :, 0] + g_G     # a_G = R E a + g
+    v = np.cumsum(np.concatenate((nav.v_G[None], a_G * dt[:, None])), axis=0)          # v+ = v + a_G dt
+    p = np.cumsum(np.concatenate((nav.p_GI[None], v[:K] * dt[:, None] + (0.5 * dt * dt)[:, None] * a_G)), axis=0)
+    return RE, a_G, p, v
+
+
+def _suffix_sum(X: np.ndarray) -> np.ndarray:
+    """S[m] = sum_(l >= m) X[l] along axis 0, with one more row S[K] = 0."""
+    K = X.shape[0]
+    S = np.empty((K + 1,) + X.shape[1:])
+    S[K] = 0.0
+    np.cumsum(X[::-1], axis=0, out=S[K - 1::-1])
+    return S
+
+
+def _compose_cov(M: np.ndarray, R0: np.ndarray, RE: np.ndarray, E: np.ndarray, Jh: np.ndarray, Jw: np.ndarray,
+                 a: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """eq. (7), Appendix A composed over K steps (see the section comment): (Phi (21,21), W (21, 12 K))
+    with P_K = Phi P_0 Phi^T + W diag(q) W^T, q the (K, 12) noise variances flattened. M (K+1,3,3):
+    the attitudes relative to R0; RE = R0 M_k E_k."""
+    K = dt.shape[0]
+    d3, h3 = dt[:, None, None], 0.5 * dt[:, None, None]
+    tau = _suffix_sum(dt)                                        # tau_m = t_K - t_m
+    c3 = h3 + tau[1:, None, None]
+    # 1. suffix sums [Prho; Vrho] (K+1, 6, 3) of [(dt/2 + tau_(l+1)) Lam_l; Lam_l], Lam = -dt R_0 [f]x
+    f = np.matmul(np.matmul(M[:K], E), a[:, :, None])[:, :, 0]
+    L = np.empty((K, 6, 3))
+    np.multiply(-d3, np.matmul(R0, _skew_batch(f)), out=L[:, 3:])
+    np.multiply(c3, L[:, 3:], out=L[:, :3])
+    PV = _suffix_sum(L)
+    # 2. D_k (K, 9, 6): the effect of [db_g + n_g, db_a + n_a] during step k on [rho, dp, dv] at the end
+    Gam = -d3 * np.matmul(M[1:], Jw)                             # -dt M_(k+1) J_r(w dt)
+    VV = np.concatenate(((h3 * d3) * np.matmul(np.matmul(RE, _skew_batch(a)), Jh), -d3 * RE), axis=2)  # [v_g, v_a]
+    D = np.empty((K, 9, 6))
+    D[:, 0:3, 0:3] = Gam
+    D[:, 0:3, 3:6] = 0.0
+    np.multiply(c3, VV, out=D[:, 3:6])
+    D[:, 6:9] = VV
+    D[:, 3:9, 0:3] += np.matmul(PV[1:], Gam)
+    C = _suffix_sum(D)                                           # of a bias change before step m
+    # 3. in rho coordinates, then dr = M_K^T rho at the end: Phi = T_K Phi_rho, W = T_K W_rho
+    Phi = np.eye(DIM)
+    Phi[_P, _R], Phi[_V, _R] = PV[0, :3], PV[0, 3:]
+    Phi[_P, _V] = tau[0] * _I3
+    Phi[_Y, 15:21] = C[0]
+    W = np.zeros((DIM, K, NOISE_DIM))
+    W[_Y, :, 0:6] = D.transpose(1, 0, 2)                         # n_g, n_a
+    W[_Y, :, 6:12] = (C[1:] * d3).transpose(1, 0, 2)             # n_bg, n_ba through the biases
+    W[_BG, :, 6:9] = W[_BA, :, 9:12] = (d3 * _I3).transpose(1, 0, 2)
+    W = W.reshape(DIM, -1)
+    MKt = M[K].T
+    Phi[_R, :] = MKt @ Phi[_R, :]
+    W[_R] = MKt @ W[_R]
+    return Phi, W
+
+
 @dataclass
 class ImuCounters:
     """Per-run IMU health counters (reported by the estimator)."""
@@ -206,6 +409,11 @@ class ImuPropagator:
     the remembered input and u_t (trapezoidal input over a ZOH step). An interval longer than
     `max_gap_s` is an IMU gap: it is bridged by holding the last input, in sub-steps of at most
     one nominal IMU period, counted in `counters` and flagged by `take_gap_flag()`.
+
+    Two equivalent paths: `propagate_to` applies one target at once (`step` per interval: the
+    reference); `push` only queues it and `flush` applies everything queued in one batch
+    (`propagate_steps`: the same steps, to float rounding, without a per-sample NumPy loop).
+    The estimator pushes every sample and flushes when a scan / image needs the state.
     """
 
     def __init__(self, cfg: ImuConfig, g_G: np.ndarray | None = None):
@@ -216,10 +424,16 @@ class ImuPropagator:
                                       cfg.gyro_random_walk ** 2, cfg.accel_random_walk ** 2], 3)
         self._u: tuple[np.ndarray, np.ndarray] | None = None
         self._gap_flag = False
+        # queued targets of the batch path (push / flush): their times, and their inputs as
+        # [gyro_0, accel_0, gyro_1, accel_1, ...] with the input at the state's time first
+        self._qt: list[float] = []
+        self._qu: list[np.ndarray] = []
+        self._q_end: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # target -> its input before a replacement
 
     def reset(self, gyro_rad_s, accel_m_s2) -> None:
-        """Set the input at the state's current time (after initialisation)."""
+        """Set the input at the state's current time (after initialisation); drops queued targets."""
         self._u = (np.asarray(gyro_rad_s, np.float64).copy(), np.asarray(accel_m_s2, np.float64).copy())
+        self._qt, self._qu, self._q_end = [], [], {}
 
     @property
     def last_input(self) -> tuple[np.ndarray, np.ndarray]:
@@ -263,8 +477,79 @@ class ImuPropagator:
         fs.propagate_cov(F, (Fw * q) @ Fw.T)
         return rec
 
+    # ---- batch path: queue the samples, propagate them all at once when the state is needed ----
+    def time_s(self, fs: FilterState) -> float:
+        """The filter time (s) once the queued targets are applied: the last queued target's time,
+        else fs's own."""
+        return self._qt[-1] if self._qt else fs.nav.t_s
+
+    @property
+    def pending(self) -> int:
+        """Number of queued targets (0: fs is up to date)."""
+        return len(self._qt)
+
+    def push(self, fs: FilterState, t_s: float, gyro, accel) -> None:
+        """Queue the propagation to `t_s` where the input is (gyro, accel): `propagate_to`
+        deferred until `flush` (same steps; gaps are counted and flagged here already)."""
+        g1, a1 = np.asarray(gyro, np.float64), np.asarray(accel, np.float64)
+        t_now = self.time_s(fs)
+        dt = float(t_s) - t_now
+        qu = self._qu
+        if dt <= 0.0:                        # no time elapses: only the input changes
+            if self._qt:                     # (the step into the last target keeps its end input)
+                self._q_end.setdefault(len(self._qt) - 1, (qu[-2], qu[-1]))
+                qu[-2], qu[-1] = g1, a1
+            self._u = (g1, a1)
+            return
+        if not self._qt:
+            qu[:] = self.last_input
+        qu += (g1, a1)
+        self.counters.max_dt_s = max(self.counters.max_dt_s, dt)
+        if dt > self.cfg.max_gap_s:
+            self.counters.gaps += 1
+            self.counters.gap_time_s += dt
+            self._gap_flag = True
+            log.warning("IMU gap of %.3f s at t=%.3f s bridged by holding the last sample", dt, t_now)
+        self._qt.append(float(t_s))
+        self._u = (g1, a1)
+
+    def flush(self, fs: FilterState) -> StepBatch | None:
+        """Apply the queued targets to `fs` in one batch (eq. 5 mean, eq. 7 covariance; equal to
+        calling `propagate_to` per target, to float rounding). Returns the steps (None: none)."""
+        if not self._qt:
+            return None
+        t = np.array([fs.nav.t_s] + self._qt)
+        U = np.array(self._qu).reshape(-1, 6)          # rows [gyro, accel], the state's time first
+        Ue = U[1:]
+        if self._q_end:
+            Ue = Ue.copy()
+            for i, (g, a) in self._q_end.items():
+                Ue[i, :3], Ue[i, 3:] = g, a
+        t0, dt, um = _step_inputs(t, U, Ue, self.cfg.max_gap_s, self.cfg.rate_hz)
+        self._qt, self._qu, self._q_end = [], [], {}
+        return self.propagate_steps(fs, t0, dt, um[:, :3], um[:, 3:], float(t[-1]))
+
+    def propagate_steps(self, fs: FilterState, t0_s: np.ndarray, dt_s: np.ndarray, gyro: np.ndarray,
+                        accel: np.ndarray, t_end_s: float) -> StepBatch:
+        """K held-input steps (`step` K times) in one batch; fs ends stamped at t_end_s."""
+        nav = fs.nav
+        w, a = gyro - nav.b_g, accel - nav.b_a
+        E, Jh, Ew, Jw = _exp_jr_batch(w * dt_s[:, None])          # Exp / J_r of w dt / 2 and w dt
+        M = _rotation_chain(_I3, Ew)                              # 1. mean, eq. (5): R_k = R_0 M_k
+        R = np.matmul(nav.R_GI, M)
+        RE, a_G, p, v = _mean_batch(nav, R, E, a, dt_s, self.g_G)
+        Phi, W = _compose_cov(M, nav.R_GI, RE, E, Jh, Jw, a, dt_s)   # 2. eq. (7)
+        q = self._q_density2[None, :] / np.maximum(dt_s, 1e-9)[:, None]  # noise_covariance's diagonal
+        fs.propagate_cov_composed(Phi, W, q.ravel())
+        K = dt_s.shape[0]
+        fs.set_nav(NavState._fresh(R[K], p[K], nav.R_IC, nav.p_IC, v[K], nav.b_g, nav.b_a, t_end_s))
+        return StepBatch(t0_s, dt_s, R[:K], p[:K], v[:K], w, a_G)
+
+    # ---- per-sample path (the reference of the batch path) ------------------------------------
     def propagate_to(self, fs: FilterState, t_s: float, gyro, accel) -> list[ImuStep]:
         """Propagate `fs` from its time to `t_s` where the input is (gyro, accel)."""
+        if self._qt:
+            raise EstimatorError("ImuPropagator.propagate_to with queued targets: call flush(fs) first")
         g0, a0 = self.last_input
         g1, a1 = np.asarray(gyro, np.float64), np.asarray(accel, np.float64)
         dt = float(t_s) - fs.nav.t_s
@@ -406,6 +691,6 @@ class StaticInitializer:
             "imu.init_max_gyro_std_rad_s / imu.init_max_accel_std_m_s2 (vibrating platforms).")
 
 
-__all__ = ["gravity_vector", "propagate_mean", "error_jacobians", "noise_covariance", "ImuStep",
+__all__ = ["gravity_vector", "propagate_mean", "error_jacobians", "noise_covariance", "ImuStep", "StepBatch",
            "ImuCounters", "ImuPropagator", "StaticInit", "StaticInitializer", "rotation_from_gravity",
            "NOISE_DIM"]

@@ -212,6 +212,16 @@ class FilterState:
         S *= 0.5
         self._P = S
 
+    def propagate_cov_composed(self, Phi: np.ndarray, W: np.ndarray, q: np.ndarray) -> None:
+        """eq. (7) for several steps composed into one: P <- Phi P Phi^T + W diag(q) W^T, with Phi
+        the product of the steps' F_dx (21x21), W (21, n) the noise columns carried to the end and
+        q (n,) their variances (imu.ImuPropagator.propagate_steps)."""
+        P = Phi @ self._P @ Phi.T
+        P += (W * q) @ W.T
+        S = P.T + P
+        S *= 0.5
+        self._P = S
+
     def set_nav(self, nav: NavState) -> None:
         """Replace the mean without touching P (IMU mean propagation, eq. 5)."""
         self.nav = nav
