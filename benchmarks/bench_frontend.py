@@ -158,6 +158,39 @@ def bench_landmarks(cfg, frames=200, n=150, seed=0, manager=LandmarkManager):
     return vis_ms[8:], kf_ms[2:], other_ms[2:], mgr
 
 
+def bench_depth(poses=60, scans=10, points=5000, rays=22, seed=0):
+    """LiDAR depth prior per keyframe: LidarDepthLookup.prepare + one lookup_rays of `rays` feature
+    rays, the full z-buffer vs the lazy lookup (only the cells the rays need), alternating pose by
+    pose, process CPU ms. Scene: a noisy box room around a camera moving through it (~50k points
+    kept, as the demo run). Returns (full ms, lazy ms, identical depths?)."""
+    from r2live_ti.estimator.vio import LidarDepthLookup
+
+    rng = np.random.default_rng(seed)
+    cam = CameraModel(W, H, 430.0, 431.0, 319.5, 255.5, "radtan", (-0.12, 0.02, 1e-4, -2e-4))
+    full, lazy = LidarDepthLookup(cam, keep_scans=scans), LidarDepthLookup(cam, keep_scans=scans, lazy=True)
+    t_full, t_lazy, same = [], [], True
+    for k in range(poses + scans):
+        R_GC, p_GC = exp_so3(np.array([0.05 * np.sin(0.2 * k), 0.3 * np.sin(0.05 * k), 0.02 * k])), \
+            np.array([0.05 * k, 0.5 * np.sin(0.1 * k), 0.0])
+        d = rng.normal(size=(points, 3))                                  # a scan: rays hitting the
+        d /= np.abs(d).max(axis=1, keepdims=True)                         # walls of a 12 x 8 x 6 m box
+        pts = p_GC + d * np.array([6.0, 4.0, 3.0]) + rng.normal(0, 0.02, (points, 3))
+        for look in (full, lazy):
+            look.add_points(pts)
+        if k < scans:
+            continue
+        U = cam.unproject(np.column_stack([rng.uniform(0, W - 1, rays), rng.uniform(0, H - 1, rays)])) @ R_GC.T
+        out = {}
+        for name in (("full", "lazy") if k % 2 else ("lazy", "full")):
+            look = full if name == "full" else lazy
+            t0 = time.process_time()
+            look.prepare(R_GC, p_GC)
+            out[name] = look.lookup_rays(p_GC, U)
+            (t_full if name == "full" else t_lazy).append((time.process_time() - t0) * 1e3)
+        same &= bool(np.array_equal(out["full"], out["lazy"], equal_nan=True))
+    return t_full, t_lazy, same
+
+
 def _compare(title, rows):
     """rows: (stage, baseline values, current values) -> table with the median ratio now / baseline."""
     print(f"\n{title}\n| {'stage':<22} | {'base med':>8} | {'base p95':>8} | {'now med':>8} | {'now p95':>8} "
@@ -211,6 +244,9 @@ def main() -> int:
     print(f"track lengths (frames, {len(lengths)} tracks): p10 {q[0]:.0f}, p25 {q[1]:.0f}, median {q[2]:.0f}, "
           f"p75 {q[3]:.0f}, p90 {q[4]:.0f}, max {lengths.max()}")
     lm = {v: bench_landmarks(cfg, manager=m) for v, m in managers.items()}
+    t_full, t_lazy, same = bench_depth()
+    _compare(f"LiDAR depth prior per keyframe (prepare + 22-ray lookup, ~50k points, process CPU; "
+             f"base = full z-buffer, now = lazy; identical depths: {same})", [("depth", t_full, t_lazy)])
     lm_rows = [("visible", 0), ("add_frame keyframe", 1), ("add_frame other frame", 2)]
     if "base" in variants:
         _compare("tracker stages per image (ms; base = " + args.baseline_rev + ")",

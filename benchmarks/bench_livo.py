@@ -28,7 +28,8 @@ markdown accuracy table (ATE after SE(3) alignment, max error, frames, divergenc
 per-image camera-update stage times (ms, median / p95 / max after `--warmup` images) with the
 median number of tracked features and of landmarks used. Stages (estimator.vio / estimator.py):
 propagate (IMU propagation to the image time), track (KLT, RANSAC, detection), visible, models,
-update (ESIKF iterations), depth (LiDAR z-buffer at keyframes), landmarks (triangulation /
+update (ESIKF iterations), depth (LiDAR z-buffer at keyframes; ~0 with a lazy LidarDepthLookup,
+whose cells are computed at the lookups, i.e. inside landmarks), landmarks (triangulation /
 depth priors), other (total minus the named stages), total (the whole camera step). Recordings
 are simulated once (JPEG images) into the cache folder; delete it to re-simulate.
 """

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from r2live_ti.errors import EstimatorError
 from r2live_ti.estimator.esikf import iterated_update
 from r2live_ti.estimator.models.camera_reproj import (CHI2_95_2DOF, FULL_COLS, POSE_COLS, CameraReprojModel,
                                                       reprojection_jacobians)
@@ -239,3 +240,26 @@ def test_anchored_landmarks_carry_no_extrinsic_information_at_the_anchor_pose():
     assert np.abs(fixed[:, :, 6:]).max() > 1.0
     np.testing.assert_allclose(anch[:, :, 6:], 0.0, atol=1e-8 * np.abs(fixed).max())
     np.testing.assert_allclose(anch[:, :, :6], fixed[:, :, :6])   # the pose columns are unchanged
+
+
+def test_fit_gate_keeps_good_features_under_an_over_confident_prior():
+    """Gate "fit": with a pose error 5x the prior's std (an over-confident P) the innovation gate
+    rejects most good features, the gate on the residuals after the robust fit only the outliers."""
+    rng = np.random.default_rng(11)
+    cam = camera(False)
+    truth = nav(rng)
+    P_G = landmarks_in_view(rng, cam, truth, 60, depth=(3.0, 8.0))
+    vis = visible(cam, truth, P_G, 0.0, pixel_noise=0.3, rng=rng)
+    z = vis.px.copy()
+    z[:5] += np.array([30.0, -25.0])                    # 5 gross outliers
+    vis = VisibleLandmarks(vis.index, vis.ids, z, vis.xy, vis.P_G, vis.cov_G)
+    x0 = truth.boxplus(np.concatenate([[0.004, -0.006, 0.005], [0.05, -0.04, 0.03], np.zeros(15)]))
+    P = initial_covariance(0.01, np.radians(0.1), 0.1, 1e-3, 0.05, 1e-4, 1e-4)
+    prior = CameraReprojModel(cam, vis, 1.0, prior_cov=P, gate="prior", estimate_extrinsic=False)
+    prior.normal_equations(x0)
+    fit = CameraReprojModel(cam, vis, 1.0, prior_cov=P, gate="fit", estimate_extrinsic=False)
+    fit.normal_equations(x0)
+    assert prior.n_gated > 30
+    assert fit.n_gated == 5 and not fit.gate_mask[:5].any() and fit.gate_mask[5:].all()
+    with pytest.raises(EstimatorError):
+        CameraReprojModel(cam, vis, 1.0, gate="robust")

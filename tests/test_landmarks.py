@@ -197,6 +197,45 @@ def test_parallax_check_and_lidar_depth_prior_on_a_plane():
     np.testing.assert_allclose(across, np.repeat((depth / CAM.focal_px)[:, None] ** 2, 2, axis=1), rtol=1e-6)
 
 
+def test_batched_depth_lookup_places_the_same_landmarks_as_per_ray_calls():
+    """A lookup with lookup_rays gets each keyframe's rays in one call; the landmarks it places
+    (positions, covariances, statuses) equal, to the bit, those of the same lookup called ray by ray."""
+    rng = np.random.default_rng(8)
+    P = np.column_stack([np.full(120, 8.0), rng.uniform(-4, 4, 120), rng.uniform(-3, 3, 120)])
+    poses = [(_look(0.0), np.array([0.001 * k, 0.0, 0.0])) for k in range(7)]
+
+    def plane(o, u):                                    # the plane x_G = 8 m, no depth where y_G < -2
+        s = (8.0 - o[0]) / u[0]
+        return s if s > 0 and (o + s * u)[1] >= -2.0 else None
+
+    class Batched:
+        calls = 0
+
+        def __call__(self, o, u):
+            raise AssertionError("the batched lookup should not be called ray by ray")
+
+        def lookup_rays(self, o, U):
+            Batched.calls += 1
+            s = (8.0 - o[0]) / U[:, 0]
+            return np.where((s > 0) & (o[1] + s * U[:, 1] >= -2.0), s, np.nan)
+
+    for keep_once in (True, False):
+        cfg = CameraConfig(depth_prior_std_m=0.05, depth_prior_over_triangulation=keep_once)
+        m1, _ = _run_manager(np.random.default_rng(1), P, poses, cfg=cfg, depth_lookup=plane)
+        Batched.calls = 0
+        m2, _ = _run_manager(np.random.default_rng(1), P, poses, cfg=cfg, depth_lookup=Batched())
+        assert Batched.calls == 3                         # one call per keyframe (frames 0, 3, 6)
+        ids = sorted(m1.landmarks)
+        assert ids == sorted(m2.landmarks)
+        placed = [i for i in ids if m1.landmarks[i].status == "depth_prior"]
+        assert 40 <= len(placed) < len(ids)               # some rays have no depth
+        for i in ids:
+            a, b = m1.landmarks[i], m2.landmarks[i]
+            assert a.status == b.status and (a.P_G is None) == (b.P_G is None)
+            if a.P_G is not None:
+                assert np.array_equal(a.P_G, b.P_G) and np.array_equal(a.cov_G, b.cov_G)
+
+
 def test_lidar_placed_landmarks_are_kept_and_not_solved_again(monkeypatch):
     """depth_prior_over_triangulation (default): a landmark placed on the LiDAR map keeps that
     position through later keyframes with parallax, and triangulate_batch is not asked to solve it;

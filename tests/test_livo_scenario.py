@@ -131,14 +131,14 @@ def test_lidar_blockage_no_divergence(demo_clean, demo_lidarblock):
     cam_t = np.array([float(h["stamp_s"]) for h in blocked["health"] if h["kind"] == "camera"])
     assert np.sum((cam_t > 6.2) & (cam_t < 8.8)) > 40       # camera frames keep coming through the gap
     assert clean["acc"]["ate_rmse_m"] < 0.02                # measured 0.0086 m (seed 3, 14 s; LIO 0.023)
-    assert blocked["acc"]["ate_rmse_m"] < 0.04              # measured 0.019 m
+    assert blocked["acc"]["ate_rmse_m"] < 0.04              # measured 0.012 m (0.018 m before camera.gate_chi2)
 
 
 @slow
-@pytest.mark.xfail(strict=True, reason="issue 5 target missed: with the LiDAR blocked 3 s the LIVO ATE is 2.6x "
-                   "the clean run (0.018 vs 0.007 m, seed 3; the clean run improved, the blocked one did not); "
-                   "the camera bounds the IMU-only drift but not fully (rot rmse 0.42 vs 0.29 deg)")
 def test_lidar_blockage_within_twice_clean(demo_clean, demo_lidarblock):
+    # issue 5 target. Measured (seed 3): 0.012 vs 0.007 m; before the camera gate stopped rejecting the
+    # old landmarks that disagree with the drifting pose (camera.gate / gate_chi2) and LiDAR-placed
+    # landmarks got their depth std from the map (camera.depth_prior_std_from_map): 0.018 m, 2.6x
     assert demo_lidarblock["acc"]["ate_rmse_m"] <= 2.0 * demo_clean["acc"]["ate_rmse_m"]
 
 
@@ -295,3 +295,55 @@ def test_landmarks_keep_lidar_depth_over_triangulation():
     # ones carry the doubled baseline: twice the depth
     assert np.allclose(P_keep[:, 2], P_true[:, 2], atol=0.05)
     assert np.all(P_tri[:, 2] > 1.5 * P_true[:, 2])
+
+
+def _plane_depth(n: np.ndarray, d0: float, rays: np.ndarray) -> np.ndarray:
+    """Distance along unit rays (N, 3) from the origin to the plane n . x = d0 (camera frame)."""
+    return d0 / (rays @ n)
+
+
+def test_lidar_depth_std_follows_the_surface_slope_and_edges():
+    """Fast: the along-ray std of a LiDAR-placed landmark is the floor on a fronto-parallel plane,
+    floor^2 + (per-cell depth change)^2 / 12 on a slanted one (the change from the plane's geometry,
+    not from the lookup), large beside a depth edge, and the fallback where the map has no depth."""
+    from r2live_ti.estimator.vio import LidarDepthLookup, lidar_depth_std
+
+    cam = _camera()
+    rng = np.random.default_rng(7)
+    dirs = np.column_stack([rng.uniform(-0.9, 0.9, 300000), rng.uniform(-0.7, 0.7, 300000), np.ones(300000)])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    px = np.array([[200.0, 240.0], [320.0, 200.0], [420.0, 300.0]])       # features well inside the image
+    u = cam.unproject(px)
+    floor, fallback = 0.02, 0.1
+    stds = {}
+    for name, n in (("flat", np.array([0.0, 0.0, 1.0])),
+                    ("slanted", np.array([np.sin(np.radians(50.0)), 0.0, np.cos(np.radians(50.0))]))):
+        look = LidarDepthLookup(cam, keep_scans=1, cell_px=8)
+        look.add_points(dirs * _plane_depth(n, 4.0, dirs)[:, None])
+        look.prepare(np.eye(3), np.zeros(3))
+        P = u * _plane_depth(n, 4.0, u)[:, None]
+        stds[name] = lidar_depth_std(look, cam, np.eye(3), np.zeros(3), P, floor, fallback)
+        # expected: the plane's own depth change over one cell (8 px) in u and v
+        g = []
+        for off in (np.array([8.0, 0.0]), np.array([0.0, 8.0])):
+            up, um = cam.unproject(px + off), cam.unproject(px - off)
+            g.append((_plane_depth(n, 4.0, up) - _plane_depth(n, 4.0, um)) / 2.0)
+        expect = np.sqrt(floor ** 2 + (g[0] ** 2 + g[1] ** 2) / 12.0)
+        assert np.allclose(stds[name], expect, rtol=0.25), (name, stds[name], expect)
+    assert np.allclose(stds["flat"], floor, rtol=0.1)
+    assert np.all(stds["slanted"] > 1.3 * stds["flat"])
+    # a depth edge: a box face 2 m away covering the left half of the 4 m plane, a feature on the
+    # face half a cell from its border; and a feature where the map has no point at all
+    look = LidarDepthLookup(cam, keep_scans=1, cell_px=8)
+    far = dirs * _plane_depth(np.array([0.0, 0.0, 1.0]), 4.0, dirs)[:, None]
+    near = dirs * _plane_depth(np.array([0.0, 0.0, 1.0]), 2.0, dirs)[:, None]
+    look.add_points(np.vstack([far[far[:, 0] > 0.0], near[near[:, 0] <= 0.0]]))
+    look.prepare(np.eye(3), np.zeros(3))
+    ue = cam.unproject(np.array([[cam.cx - 4.0, 240.0]]))         # cells of 8 px: the edge at u = cx is a cell border
+    s_edge = lidar_depth_std(look, cam, np.eye(3), np.zeros(3), ue * 2.0 / ue[:, 2:3], floor, fallback)
+    assert s_edge[0] > 0.2                         # the 2 m step one cell away
+    empty = LidarDepthLookup(cam, keep_scans=1, cell_px=8)
+    empty.add_points(far[far[:, 0] > 0.3])         # nothing left of x/z = 0.075
+    empty.prepare(np.eye(3), np.zeros(3))
+    ul = cam.unproject(np.array([[100.0, 240.0]]))
+    assert lidar_depth_std(empty, cam, np.eye(3), np.zeros(3), ul * 4.0 / ul[:, 2:3], floor, fallback)[0] == fallback

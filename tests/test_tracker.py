@@ -331,6 +331,108 @@ def test_lidar_depth_lookup_chunked_prepare_equals_one_pass():
         look.add_points(scans[0][:500])                  # a 4th scan drops the first: rebuilt
 
 
+def _noisy_boxes_scene(rng, R_GC, p_GC, n=12000):
+    """World points (N, 3) of a noisy slanted plane at 2-12 m and a near box in front (depth edges),
+    in and just around the view of camera (R_GC, p_GC)."""
+    x, y = rng.uniform(-0.9, 0.9, n), rng.uniform(-0.75, 0.75, n)
+    z = 6.0 + 3.0 * x + 1.5 * y + rng.normal(0, 0.02, n)             # slanted plane
+    box = (np.abs(x) < 0.3) & (np.abs(y) < 0.4)
+    z = np.where(box, 2.5 + rng.normal(0, 0.01, n), np.clip(z, 2.0, 12.0))
+    q = np.column_stack([x * z, y * z, z])
+    return q @ R_GC.T + p_GC
+
+
+@pytest.mark.parametrize("lens", ["radtan", "equidistant", "none"])
+def test_lidar_depth_lookup_rays_and_lazy_mode_equal_the_full_z_buffer(lens):
+    """lookup_rays equals __call__ ray by ray; the lazy lookup (prepare keeps the pose, a lookup
+    computes the cells its rays need) returns the same depths and fills those cells of the z-buffer
+    with the full prepare's values, to the bit."""
+    from r2live_ti.estimator import vio
+
+    dist = {"radtan": (-0.12, 0.02, 1e-4, -2e-4), "equidistant": (0.01, -0.005, 0.001, 0.0), "none": ()}[lens]
+    cam = CameraModel(W, H, 430.0, 431.0, 319.5, 255.5, lens, dist)
+    rng = np.random.default_rng(11)
+    eager, lazy = vio.LidarDepthLookup(cam, keep_scans=2), vio.LidarDepthLookup(cam, keep_scans=2, lazy=True)
+    assert lazy.lazy and not eager.lazy
+    found = 0
+    for k in range(3):
+        R_GC, p_GC = exp_so3(np.array([0.1 * k, -0.2, 0.3 + 0.1 * k])), np.array([1.0, -2.0 + k, 0.5])
+        for look in (eager, lazy):                                     # two scans; the third drops the first
+            look.add_points(_noisy_boxes_scene(np.random.default_rng(k), R_GC, p_GC))
+        n_view = eager.prepare(R_GC, p_GC)
+        assert n_view > 1500 and lazy.prepare(R_GC, p_GC) == -1
+        extra = _noisy_boxes_scene(rng, R_GC, p_GC)[:300] * 0.5 + 0.5 * p_GC   # nearer, after prepare:
+        for look in (eager, lazy):                                     # in neither z-buffer
+            look.add_points(extra)
+        px = np.column_stack([rng.uniform(0, W - 1, 60), rng.uniform(0, H - 1, 60)])
+        U = cam.unproject(px) @ R_GC.T
+        U[:3] = -U[:3]                                                 # behind the camera: no depth
+        one = np.array([np.nan if (d := eager(p_GC, u)) is None else d for u in U])
+        one_lazy = np.array([np.nan if (d := lazy(p_GC, u)) is None else d for u in U])
+        for got in (eager.lookup_rays(p_GC, U), lazy.lookup_rays(p_GC, U), one_lazy):
+            np.testing.assert_array_equal(got, one)                    # NaN where one is NaN, else equal
+        done = lazy._done
+        assert 20 <= done.sum() < 0.1 * done.size                       # only the cells of the rays
+        for a, b in ((eager._zmin, lazy._zmin), (eager._zmax, lazy._zmax), (eager._zdepth, lazy._zdepth)):
+            np.testing.assert_array_equal(a[done], b[done])
+        assert np.isnan(lazy.lookup_rays(p_GC + 0.01, U[:5])).all()      # another origin: no depth
+        found += int(np.isfinite(one).sum())
+    assert found > 90                                                  # most rays hit a surface
+
+
+def test_lidar_depth_lookup_lazy_mode_needs_a_lens_without_fold_back():
+    """A strong barrel lens folds rays far off axis back into the image: lazy mode is refused
+    (the lookup then prepares the full z-buffer)."""
+    from r2live_ti.estimator import vio
+
+    folding = CameraModel(W, H, 430.0, 431.0, 319.5, 255.5, "radtan", (-0.6, 0.05, 0.0, 0.0))
+    assert not vio._lens_is_injective(folding)
+    look = vio.LidarDepthLookup(folding, lazy=True)
+    assert not look.lazy
+    look.add_points(_noisy_boxes_scene(np.random.default_rng(2), np.eye(3), np.zeros(3)))
+    assert look.prepare(np.eye(3), np.zeros(3)) > 1000
+
+
+def test_fewer_klt_levels_for_the_backward_check_and_the_predicted_flow(big_texture):
+    """camera.klt_backward_levels / klt_levels_predicted set the pyramid levels of the backward pass
+    (started at the previous positions) and of a forward pass started from the rotation prediction.
+    With one level each: the true sub-pixel flow, a fast turn tracked with the prediction, and the
+    forward-backward check (with RANSAC) still drops the tracks whose patch changed."""
+    cfg = CameraConfig(klt_levels=3, klt_backward_levels=0, klt_levels_predicted=1)
+    tr = FeatureTracker(PINHOLE, cfg)
+    assert (tr._lk["maxLevel"], tr._lk_back["maxLevel"], tr._lk_pred["maxLevel"]) == (3, 0, 1)
+    full = FeatureTracker(PINHOLE, CameraConfig(klt_levels=3, klt_backward_levels=-1, klt_levels_predicted=-1))
+    assert full._lk_back["maxLevel"] == full._lk_pred["maxLevel"] == 3              # -1: klt_levels
+    # 1. exact translation, no prediction (full forward pyramid, one-level backward pass)
+    a, b = band_limited(0), band_limited(0, 3.3, -2.1)
+    f0, f1 = tr.track(0.0, a), tr.track(0.05, b)
+    p0, p1 = _flow(f0, f1)
+    assert len(p0) >= 140
+    assert np.median(np.linalg.norm(p1 - p0 - [3.3, -2.1], axis=1)) < 0.03
+    # 2. a changed patch: a region of b replaced by other texture loses its tracks
+    c = b.copy()
+    c[150:350, 200:450] = band_limited(9)[150:350, 200:450]
+    tr2 = FeatureTracker(PINHOLE, cfg)
+    g0 = tr2.track(0.0, a)
+    g1 = tr2.track(0.05, c)
+    inside = (g0.px[:, 0] > 215) & (g0.px[:, 0] < 435) & (g0.px[:, 1] > 165) & (g0.px[:, 1] < 335)
+    # (the one-level check alone passes a few more of them than the full pyramid, 4 vs 2 of 18
+    # without RANSAC; RANSAC then leaves 1 in both)
+    assert inside.sum() >= 15 and np.isin(g0.ids[inside], g1.ids).sum() <= 1
+    clear = ~((g0.px[:, 0] > 185) & (g0.px[:, 0] < 465) & (g0.px[:, 1] > 135) & (g0.px[:, 1] < 365))
+    assert np.isin(g0.ids[clear & PINHOLE.in_image(g0.px, 40.0)], g1.ids).mean() > 0.9   # windows clear of it
+    # 3. a 5 deg yaw (~38 px) with the rotation prediction and two forward levels
+    base = np.ascontiguousarray(big_texture[100:100 + H, 150:150 + W])
+    R_step = exp_so3(np.array([0.0, np.radians(5.0), 0.0]))
+    Hm = PINHOLE.K @ R_step.T @ np.linalg.inv(PINHOLE.K)
+    img1 = cv2.warpPerspective(base, Hm, (W, H), flags=cv2.INTER_CUBIC)
+    tr3 = FeatureTracker(PINHOLE, cfg)
+    h0 = tr3.track(0.0, base)
+    q0, q1 = _flow(h0, tr3.track(0.05, img1, R_prev_cur=R_step))
+    q = cv2.perspectiveTransform(q0.reshape(-1, 1, 2), Hm)[:, 0]
+    assert len(q0) >= 60 and np.median(np.linalg.norm(q1 - q, axis=1)) < 0.15
+
+
 # ---- real images ------------------------------------------------------------------------------
 
 def _euroc_frames(n=None, camera="cam0"):

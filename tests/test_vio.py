@@ -257,3 +257,16 @@ def test_estimator_initialize_starts_from_the_given_state():
     np.testing.assert_allclose(s.v_G, 0.0, atol=1e-6)
     assert np.linalg.norm(log_so3(R.T @ s.R_GI)) < 1e-6
     assert est.prop.counters.out_of_order == 0
+
+
+def test_camera_gate_settings_reach_the_model(recording):
+    """camera.gate / gate_chi2 decide the reprojection model's gate: the default gates on the
+    residuals after the robust fit at gate_chi2, "none" turns the gate off, an explicit chi2_gate wins."""
+    from r2live_ti.config import replace
+
+    cal = recording["cal"]
+    default = VisualFrontEnd(Config(), cal)
+    assert default.chi2_gate == Config().camera.gate_chi2 and Config().camera.gate == "fit"
+    assert VisualFrontEnd(replace(Config(), camera={"gate": "none"}), cal).chi2_gate is None
+    assert VisualFrontEnd(Config(), cal, chi2_gate=5.991).chi2_gate == 5.991
+    assert VisualFrontEnd(replace(Config(), camera={"gate": "prior", "gate_chi2": 9.21}), cal).chi2_gate == 9.21

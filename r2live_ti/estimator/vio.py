@@ -31,7 +31,7 @@ from ..config import Config
 from ..errors import CalibrationError
 from ..types import CameraFrame
 from .esikf import MeasurementModel, UpdateResult
-from .models.camera_reproj import CHI2_95_2DOF, CameraReprojModel, LandmarkAnchors
+from .models.camera_reproj import CameraReprojModel, LandmarkAnchors
 from .state import NavState, indices
 from .vision.camera_model import CameraModel
 from .vision.landmarks import DepthLookup, LandmarkManager, LandmarkUpdate, VisibleLandmarks
@@ -40,6 +40,7 @@ from .vision.tracker import FeatureTracker, TrackFrame, to_gray
 log = logging.getLogger(__name__)
 
 _CHUNK = 4096          # points per pass of LidarDepthLookup.prepare (arrays of 32-96 kB)
+_LAZY_CHUNK = 16384    # points per pass of the lazy lookup's candidate scan (arrays of 128-384 kB)
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,6 +55,38 @@ class ImageProcessed:
     features_px: np.ndarray
     feature_ids: np.ndarray | None = None
     encoding: str = "mono8"
+
+
+def _mean_finite(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Element-wise mean of the finite ones of a and b (NaN where neither is)."""
+    n = np.isfinite(a).astype(np.float64) + np.isfinite(b)
+    total = np.where(np.isfinite(a), a, 0.0) + np.where(np.isfinite(b), b, 0.0)
+    return np.where(n > 0, total / np.maximum(n, 1.0), np.nan)
+
+
+def lidar_depth_std(lookup, camera: CameraModel, R_GC: np.ndarray, p_GC: np.ndarray, P_G: np.ndarray,
+                    floor_m: float, fallback_m: float) -> np.ndarray:
+    """Along-ray std (N,) m of landmarks P_G (N, 3) placed on the depth of a prepared
+    LidarDepthLookup (camera pose R_GC, p_GC; the lookup needs `lookup_rays` and `cell_px`).
+
+    The lookup gives a feature the mean depth of its z-buffer cell, so on a slanted surface the
+    feature's depth error is the depth change across the cell (it may sit anywhere in it):
+    std^2 = floor_m^2 + (g_u^2 + g_v^2) / 12, with g_u, g_v the depth change (m) per cell in u and
+    v from the lookup one cell to either side of the feature's pixel (one-sided where a side has no
+    depth; at a depth edge the change, and the std, is large). fallback_m where neither side of
+    either direction has a depth."""
+    P = np.asarray(P_G, np.float64).reshape(-1, 3)
+    d0 = np.linalg.norm(P - p_GC, axis=1)
+    # 1. the landmarks' pixels, and the rays one cell to either side in u and v
+    px = camera.project((P - p_GC) @ R_GC)                                 # R_GC^T (P - p_GC), row-wise
+    step = float(getattr(lookup, "cell_px", 8))
+    offs = np.array([[step, 0.0], [-step, 0.0], [0.0, step], [0.0, -step]])
+    rays_C = camera.unproject((px[None] + offs[:, None]).reshape(-1, 2))
+    # 2. their depths (distance along each ray) and the per-cell change, one-sided where a side is missing
+    dn = np.asarray(lookup.lookup_rays(p_GC, rays_C @ R_GC.T), np.float64).reshape(4, -1)
+    g_u, g_v = _mean_finite(dn[0] - d0, d0 - dn[1]), _mean_finite(dn[2] - d0, d0 - dn[3])
+    var = floor_m ** 2 + (np.nan_to_num(g_u) ** 2 + np.nan_to_num(g_v) ** 2) / 12.0
+    return np.where(np.isfinite(g_u) | np.isfinite(g_v), np.sqrt(var), float(fallback_m))
 
 
 def camera_pose(nav: NavState) -> tuple[np.ndarray, np.ndarray]:
@@ -75,11 +108,12 @@ class VisualFrontEnd:
     config: Config (camera, window, filter sections); calibration: the source's calibration dict
     ("camera", "camera_time_offset_s"); depth_lookup(ray_origin_G, ray_dir_G) -> depth m | None
     (LiDAR-map depth prior for landmarks without parallax). min_features: fewer visible landmarks
-    -> no camera update. chi2_gate: 95 % 2-dof gate on the innovation (None = off).
+    -> no camera update. chi2_gate: the camera gate's threshold (2 dof; None = camera.gate_chi2,
+    0 = off; camera.gate none = off whatever it is; camera.gate says where it is applied).
     """
 
     def __init__(self, config: Config, calibration: dict | None = None, depth_lookup: DepthLookup | None = None,
-                 *, min_features: int = 8, chi2_gate: float | None = CHI2_95_2DOF):
+                 *, min_features: int = 8, chi2_gate: float | None = None):
         calibration = calibration or {}
         self.cfg = config
         cc = config.camera
@@ -95,7 +129,7 @@ class VisualFrontEnd:
         if not np.isfinite(self.time_offset_s):
             raise CalibrationError(f"camera_time_offset_s must be finite, got {off!r}")
         self.min_features = int(min_features)
-        self.chi2_gate = chi2_gate
+        self.chi2_gate = None if cc.gate == "none" else (float(cc.gate_chi2 if chi2_gate is None else chi2_gate) or None)
         self.timings_ms: dict = {}
         self.health: dict = {}
         self.last_model: CameraReprojModel | None = None
@@ -152,8 +186,10 @@ class VisualFrontEnd:
         cc = self.cfg
         vis, anchors = self._anchored(vis)
         model = CameraReprojModel(self.camera, vis, cc.camera.pixel_noise_px, huber_px=cc.window.huber_px,
-                                  chi2_gate=self.chi2_gate, estimate_extrinsic=self.updates_extrinsic,
-                                  prior_cov=prior_cov, min_features=self.min_features, anchors=anchors)
+                                  chi2_gate=self.chi2_gate,
+                                  estimate_extrinsic=self.updates_extrinsic,
+                                  prior_cov=prior_cov, min_features=self.min_features, anchors=anchors,
+                                  gate="prior" if cc.camera.gate == "none" else cc.camera.gate)   # none: no gate at all
         self.last_model = model
         self.timings_ms["models"] = (time.perf_counter() - t1) * 1e3
         return [model]
@@ -176,12 +212,35 @@ class VisualFrontEnd:
         upd = self.landmarks.add_frame(tf, R_GC, p_GC, self.depth_lookup)
         if upd.is_keyframe:
             self._last_kf_index = upd.frame_index
+        if upd.depth_prior:
+            self._depth_prior_cov(tf, R_GC, p_GC)
         self._update_anchors(tf, nav)
         self.timings_ms["landmarks"] = (time.perf_counter() - t0) * 1e3
         self.health.update(n_landmarks=int(upd.landmarks), triangulated=int(upd.triangulated),
                            depth_prior=int(upd.depth_prior))
         self.last_landmark_update = upd
         return upd
+
+    def _depth_prior_cov(self, tf: TrackFrame, R_GC: np.ndarray, p_GC: np.ndarray) -> None:
+        """Along-ray std of the landmarks placed on the LiDAR depth at this keyframe (camera pose
+        R_GC, p_GC) from the map around them (camera.depth_prior_std_from_map, `lidar_depth_std`;
+        Sigma_Ps of eq. 20); the across-ray part of their covariance is kept."""
+        look, cc = self.depth_lookup, self.cfg.camera
+        if not cc.depth_prior_std_from_map or not hasattr(look, "lookup_rays"):
+            return
+        lms = self.landmarks.landmarks
+        new = [i for i in tf.ids.tolist() if (lm := lms.get(i)) is not None and lm.status == "depth_prior"
+               and lm.P_G is not None and ((a := self._anchors.get(i)) is None or a[0] is not lm.P_G)]
+        if not new:
+            return
+        P = np.array([lms[i].P_G for i in new])
+        std = lidar_depth_std(look, self.camera, R_GC, p_GC, P, cc.depth_prior_std_min_m, cc.depth_prior_std_m)
+        u = (P - p_GC) / np.linalg.norm(P - p_GC, axis=1, keepdims=True)
+        uu = u[:, :, None] * u[:, None, :]
+        Q = np.eye(3) - uu
+        for k, i in enumerate(new):
+            lm = lms[i]
+            lm.cov_G = std[k] ** 2 * uu[k] + Q[k] @ lm.cov_G @ Q[k]
 
     def _update_anchors(self, tf: TrackFrame, nav: NavState) -> None:
         """Anchor the landmarks positioned (or re-positioned) at this image to its camera frame and
@@ -289,6 +348,28 @@ def _ray_in_camera(pose, ray_origin_G, ray_dir_G) -> np.ndarray | None:
     return u_C if u_C[2] > 1e-6 else None
 
 
+def _lens_is_injective(camera: CameraModel, n: int = 161) -> bool:
+    """Whether the lens maps distinct rays to distinct pixels over the region LidarDepthLookup
+    projects (radtan: the pinhole frustum widened 1.5x; equidistant: the front hemisphere): the
+    distortion Jacobian's determinant stays positive on an n x n grid and, along the radius, the
+    distorted radius grows. LidarDepthLookup's lazy mode needs this (no fold-back)."""
+    if camera.distortion_model == "radtan":
+        lim_x = 1.5 * max(camera.cx, camera.width - camera.cx) / camera.fx
+        lim_y = 1.5 * max(camera.cy, camera.height - camera.cy) / camera.fy
+    elif camera.distortion_model == "equidistant":
+        lim_x = lim_y = 50.0                              # ~89 deg off axis
+    else:
+        return True
+    g = np.linspace(-1.0, 1.0, n)
+    xy = np.stack(np.meshgrid(g * lim_x, g * lim_y), axis=-1).reshape(-1, 2)
+    d, J = camera.distort_jacobian(xy)
+    if not (np.isfinite(J).all() and (np.linalg.det(J) > 0.0).all()):
+        return False
+    r = np.linspace(0.0, np.hypot(lim_x, lim_y), 4 * n)[:, None] * np.array([[np.sqrt(0.5), np.sqrt(0.5)]])
+    rd = np.linalg.norm(camera.distort(r), axis=1)
+    return bool(np.all(np.diff(rd) > 0.0))
+
+
 class LidarDepthLookup:
     """LiDAR-map depth prior for new landmarks (Section IV-H: visual landmarks on the LiDAR map).
 
@@ -301,13 +382,24 @@ class LidarDepthLookup:
     0.045 -> 0.033 m, tunnel 0.234 -> 0.019 m.) Calling the lookup with (ray_origin_G, unit
     ray_dir_G) then returns the distance (m) along the ray to that depth, or None when the cell saw
     no point, the ray is behind the camera, or the cell's farthest point lies more than
-    `max_spread_rel` of the depth behind it (a depth edge). Matches `vision.landmarks.DepthLookup`.
+    `max_spread_rel` of the depth behind it (a depth edge). Matches `vision.landmarks.DepthLookup`;
+    `lookup_rays(ray_origin_G, ray_dirs_G)` answers N rays at once (NaN = None).
+    `lazy=True`: prepare() keeps only the pose (returns -1) and each lookup computes the z-buffer
+    cells its rays need (and their 3 x 3 neighbours), the same numbers as the full z-buffer
+    (replayed tunnel / demo keyframes: every cell equal). Per keyframe (prepare + the landmarks'
+    lookups, process CPU, same process, loaded machine): demo 7.4 -> 5.2 ms, tunnel 11.9 -> 6.6 ms.
+    Needs a lens without fold-back (_lens_is_injective), else it stays eager.
     """
 
     def __init__(self, camera: CameraModel, *, keep_scans: int = 10, cell_px: int = 8,
                  max_spread_rel: float = 0.2, max_points: int = 400_000, near_band_m: float = 0.15,
-                 near_band_rel: float = 0.05):
+                 near_band_rel: float = 0.05, lazy: bool = False):
         self.camera = camera
+        # lazy: prepare() only stores the pose; a lookup computes the cells it needs (_fill_cells).
+        # Needs a lens without fold-back (a point outside a cell's footprint never lands in it)
+        self.lazy = bool(lazy) and _lens_is_injective(camera)
+        self._lazy_scans: list[tuple[np.ndarray, np.ndarray]] | None = None   # (points, (3, n) float32)
+        self._scans32: list[np.ndarray] = []
         self.near_band_m, self.near_band_rel = float(near_band_m), float(near_band_rel)
         self.keep_scans = int(keep_scans)
         self.cell_px = int(cell_px)
@@ -321,6 +413,8 @@ class LidarDepthLookup:
         self._zmin = np.full(ncells, np.inf)
         self._zmax = np.full(ncells, -np.inf)
         self._zdepth = self._zmin                         # per-cell depth returned (near-band mean), m
+        self._done = np.zeros(ncells, bool)               # lazy: cells computed for the current pose
+        self._boxes = self._footprints(np.arange(ncells)) if self.lazy else None
 
     def __len__(self) -> int:
         return int(sum(s.shape[0] for s in self._scans))
@@ -331,8 +425,12 @@ class LidarDepthLookup:
         if pts.shape[0]:
             self._scans.append(pts)
             self._cat = None
+            if self.lazy:                                     # (3, N) float32 rows for the lazy scan
+                self._scans32.append(np.ascontiguousarray(pts.T, np.float32))
         while len(self._scans) > self.keep_scans or (len(self._scans) > 1 and len(self) > self.max_points):
             self._scans.pop(0)
+            if self.lazy:
+                self._scans32.pop(0)
 
     def prepare(self, R_GC: np.ndarray, p_GC: np.ndarray) -> int:
         """Build the z-buffer at camera pose (R_GC, p_GC); returns the number of points in view.
@@ -342,16 +440,25 @@ class LidarDepthLookup:
         coordinate columns: camera frame R_GC^T (P - p_GC), depth and frustum culls, the lens
         projection of the survivors (CameraModel.project_xyz), then the per-cell min / max depth.
         Every step is the arithmetic of the one-pass (N, 3) computation, so the z-buffer is the same
-        to the bit."""
+        to the bit. With `lazy`, only the pose (and the current points) are kept and -1 is returned:
+        each lookup then computes the cells its rays need (_fill_cells, the same numbers)."""
         R, p = np.asarray(R_GC, np.float64), np.asarray(p_GC, np.float64)
         self._pose = (R, p)
         self._zmin.fill(np.inf)
         self._zmax.fill(-np.inf)
         self._zdepth = self._zmin
+        self._lazy_scans = None
         if not self._scans:
+            self._done.fill(True)
             return 0
+        if self.lazy:                                       # the scans of now (add_points after this
+            self._zdepth = np.full(self._zmin.size, np.inf)  # prepare does not change them)
+            self._done.fill(False)
+            self._lazy_scans = list(zip(self._scans, self._scans32))
+            return -1
         if self._cat is None or self._cat.shape[0] != len(self):
             self._cat = np.concatenate(self._scans) if len(self._scans) > 1 else self._scans[0]
+        self._done.fill(True)
         cells, depths = [], []
         for s in range(0, self._cat.shape[0], _CHUNK):                    # chunks of ~100 kB arrays:
             c, z = self._zbuffer((self._cat[s:s + _CHUNK] - p) @ R)       # the allocator recycles them
@@ -407,6 +514,9 @@ class LidarDepthLookup:
         return None if ok.all() else np.flatnonzero(ok)
 
     def __call__(self, ray_origin_G: np.ndarray, ray_dir_G: np.ndarray) -> float | None:
+        if self.lazy:
+            d = self.lookup_rays(ray_origin_G, np.asarray(ray_dir_G, np.float64).reshape(1, 3))[0]
+            return None if np.isnan(d) else float(d)
         u_C = _ray_in_camera(self._pose, ray_origin_G, ray_dir_G)
         if u_C is None:
             return None
@@ -419,6 +529,128 @@ class LidarDepthLookup:
         if not np.isfinite(z0) or z1 - z0 > self.max_spread_rel * z0:
             return None
         return float(z0 / u_C[2])
+
+    def lookup_rays(self, ray_origin_G: np.ndarray, ray_dirs_G: np.ndarray) -> np.ndarray:
+        """`__call__` for N unit rays (N, 3) from one origin at once: depths (N,) m, NaN where
+        `__call__` returns None (the same numbers: each ray is rotated into C as there, the lens
+        projection and cell lookup work on all rows together)."""
+        D = np.asarray(ray_dirs_G, np.float64).reshape(-1, 3)
+        out = np.full(len(D), np.nan)
+        if self._pose is None or not len(D) or np.linalg.norm(np.asarray(ray_origin_G) - self._pose[1]) > 1e-6:
+            return out
+        R_GC = self._pose[0]
+        U = np.array([R_GC.T @ d for d in D])                            # as _ray_in_camera
+        front = U[:, 2] > 1e-6
+        if not front.any():
+            return out
+        rows = np.flatnonzero(front)
+        U = U[rows]
+        px = self.camera.project(U / U[:, 2:3])
+        inside = self.camera.in_image(px)
+        rows, U, px = rows[inside], U[inside], px[inside]
+        c = (px[:, 1].astype(np.int64) // self.cell_px) * self._ncols + px[:, 0].astype(np.int64) // self.cell_px
+        if not self._done[c].all():
+            self._fill_cells(c)
+        z0, z1 = self._zdepth[c], self._zmax[c]
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(z0) & ~(z1 - z0 > self.max_spread_rel * z0)
+        out[rows[ok]] = z0[ok] / U[ok, 2]
+        return out
+
+    def _fill_cells(self, cells: np.ndarray) -> None:
+        """Lazy mode: the z-buffer cells `cells` for the prepared pose, exactly as the full prepare
+        computes them. 1. candidates: points whose undistorted (pinhole) pixel lies in the footprint
+        of a needed cell, i.e. the bounding box of its undistorted outline, widened by 2 px; 2. the
+        full prepare's arithmetic on them (cull, lens, cell); 3. min / max / near-band mean of the
+        needed cells (each cell's points in the same order: the same sums). The 3 x 3 cells around
+        each needed one are filled in the same pass (neighbouring-cell lookups, e.g. lidar_depth_std,
+        then need no second scan of the points)."""
+        nrows = self._zmin.size // self._ncols
+        r, c = np.divmod(np.unique(cells), self._ncols)
+        r = np.clip(r[:, None] + np.array([-1, -1, -1, 0, 0, 0, 1, 1, 1]), 0, nrows - 1)
+        c = np.clip(c[:, None] + np.array([-1, 0, 1, -1, 0, 1, -1, 0, 1]), 0, self._ncols - 1)
+        need = np.unique(r * self._ncols + c)
+        need = need[~self._done[need]]
+        self._done[need] = True
+        scans, (R, p) = self._lazy_scans, self._pose
+        boxes = None if self._boxes is None else self._boxes[need]
+        if not scans or boxes is None or not np.isfinite(boxes).all():
+            if scans:                                         # cannot bound a footprint: all cells
+                self._fill_all(np.concatenate([P for P, _ in scans]), R, p)
+            return
+        u0, v0 = boxes[:, 0].min(), boxes[:, 2].min()
+        nu, nv = int(np.ceil(boxes[:, 1].max() - u0)) + 1, int(np.ceil(boxes[:, 3].max() - v0)) + 1
+        nu, nv = nu + 2, nv + 2                                # 1-px raster over the footprints
+        flat_raster = np.zeros(nv * nu + 1, bool)              # index 0: outside the raster
+        raster = flat_raster[1:].reshape(nv, nu)
+        for a, b, c, d in boxes:
+            raster[int(c - v0):int(np.ceil(d - v0)) + 1, int(a - u0):int(np.ceil(b - u0)) + 1] = True
+        cam, rows = self.camera, []
+        # candidate test in float32 on coordinate rows (errors ~1e-5 px, far inside the 2 px margin)
+        R32, p32 = R.astype(np.float32), p.astype(np.float32)
+        fx, fy, au, av = (np.float32(x) for x in (cam.fx, cam.fy, cam.cx - u0, cam.cy - v0))
+        for P, C32, s in ((P, C32, s) for P, C32 in scans for s in range(0, P.shape[0], _LAZY_CHUNK)):
+            d0, d1, d2 = C32[0, s:s + _LAZY_CHUNK] - p32[0], C32[1, s:s + _LAZY_CHUNK] - p32[1], \
+                C32[2, s:s + _LAZY_CHUNK] - p32[2]
+            Z = d0 * R32[0, 2] + d1 * R32[1, 2] + d2 * R32[2, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                iu = (d0 * R32[0, 0] + d1 * R32[1, 0] + d2 * R32[2, 0]) * fx / Z + au
+                iv = (d0 * R32[0, 1] + d1 * R32[1, 1] + d2 * R32[2, 1]) * fy / Z + av
+                ok = (Z > 0.05) & (iu >= 0.0) & (iu < nu - 1) & (iv >= 0.0) & (iv < nv - 1)
+                flat = np.where(ok, iv.astype(np.int32) * np.int32(nu) + iu.astype(np.int32) + np.int32(1), 0)
+            k = np.flatnonzero(flat_raster[flat])
+            if k.size:
+                rows.append((P[s + k] - p) @ R)                   # exact, as the full prepare's rows
+        if rows:
+            self._cells_from(np.concatenate(rows), need)
+
+    def _cells_from(self, p_C: np.ndarray, need: np.ndarray) -> None:
+        """Steps 2-3 of _fill_cells on camera-frame candidate points (n, 3)."""
+        X, Y, Z = p_C[:, 0], p_C[:, 1], p_C[:, 2]
+        keep = self._in_frustum_xyz(X, Y, Z)
+        if keep is not None:
+            X, Y, Z = X[keep], Y[keep], Z[keep]
+        u, v = self.camera.project_xyz(X, Y, Z)
+        with np.errstate(invalid="ignore"):
+            ok = (u >= 0.0) & (u <= self.camera.width - 1) & (v >= 0.0) & (v <= self.camera.height - 1)
+        u, v, Z = u[ok], v[ok], Z[ok]
+        cell = (v.astype(np.int64) // self.cell_px) * self._ncols + u.astype(np.int64) // self.cell_px
+        want = np.zeros(self._zmin.size, bool)
+        want[need] = True
+        sel = want[cell]
+        cell, Z = cell[sel], Z[sel]
+        np.minimum.at(self._zmin, cell, Z)
+        np.maximum.at(self._zmax, cell, Z)
+        z0 = self._zmin[cell]
+        near = Z <= z0 + np.maximum(self.near_band_m, self.near_band_rel * z0)
+        total = np.bincount(cell[near], weights=Z[near], minlength=self._zmin.size)
+        count = np.bincount(cell[near], minlength=self._zmin.size)
+        self._zdepth[need] = np.where(count[need] > 0, total[need] / np.maximum(count[need], 1), np.inf)
+
+    def _fill_all(self, P: np.ndarray, R: np.ndarray, p: np.ndarray) -> None:
+        """Lazy fallback: every cell (the full prepare's z-buffer)."""
+        cells, depths = [], []
+        for s in range(0, P.shape[0], _CHUNK):
+            c, z = self._zbuffer((P[s:s + _CHUNK] - p) @ R)
+            cells.append(c)
+            depths.append(z)
+        self._near_mean(np.concatenate(cells), np.concatenate(depths))
+        self._done.fill(True)
+
+    def _footprints(self, cells: np.ndarray) -> np.ndarray | None:
+        """(K, 4) boxes u0, u1, v0, v1 in undistorted (pinhole) pixels holding the undistorted outline
+        of each cell (8 outline points, 2 px margin); NaN rows where an outline does not undistort."""
+        cam, c = self.camera, self.cell_px
+        cu, cv = (cells % self._ncols) * c, (cells // self._ncols) * c
+        ou = np.array([0.0, 0.5, 1.0, 1.0, 1.0, 0.5, 0.0, 0.0])[None] * c + cu[:, None]     # outline (K, 8)
+        ov = np.array([0.0, 0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 0.5])[None] * c + cv[:, None]
+        xy, conv = cam.pixel_to_normalized(np.column_stack([ou.ravel(), ov.ravel()]), return_converged=True)
+        pu = (cam.fx * xy[:, 0] + cam.cx).reshape(len(cells), -1)
+        pv = (cam.fy * xy[:, 1] + cam.cy).reshape(len(cells), -1)
+        m = 2.0
+        boxes = np.column_stack([pu.min(axis=1) - m, pu.max(axis=1) + m, pv.min(axis=1) - m, pv.max(axis=1) + m])
+        boxes[~conv.reshape(len(cells), -1).all(axis=1)] = np.nan
+        return boxes
 
 
 class StereoDepthLookup:
@@ -503,7 +735,8 @@ class StereoDepthLookup:
         return float(self._depth[k])
 
 
-__all__ = ["VisualFrontEnd", "ImageProcessed", "LidarDepthLookup", "StereoDepthLookup", "camera_pose", "to_rgb"]
+__all__ = ["VisualFrontEnd", "ImageProcessed", "LidarDepthLookup", "StereoDepthLookup", "camera_pose", "to_rgb",
+           "lidar_depth_std"]
 
 
 class CameraUpdateHandler:
@@ -537,7 +770,7 @@ class CameraUpdateHandler:
         self._last_image: tuple[np.ndarray, str, NavState] | None = None
         # LiDAR depth prior for new landmarks, fed by the map points passed to `colour` (unless the
         # front end was given its own depth lookup)
-        self.depth = LidarDepthLookup(frontend.camera) if frontend.depth_lookup is None else None
+        self.depth = LidarDepthLookup(frontend.camera, lazy=True) if frontend.depth_lookup is None else None
 
     @property
     def max_delay_s(self) -> float:

@@ -33,11 +33,19 @@ hand-eye AX = XB constraint). The anchor IMU pose's own uncertainty can be added
 by the caller (`VisibleLandmarks.cov_G`).
 
 Robustness: features behind the camera (z_C below min_depth_m) or projecting outside the image are
-dropped at every iterate. Outliers are rejected by a chi-square gate (95 %, 2 dof = 5.991) on
-e^T S^-1 e, decided once at the first linearisation (the prior) and then frozen, where
-S = Sigma + H P H^T when the prior covariance is given (innovation gate), else Sigma. The
-survivors get a Huber weight on the Mahalanobis norm r = sqrt(e^T Sigma^-1 e) (w = 1 for r <= k,
-else k / r), recomputed at every iterate (IRLS).
+dropped at every iterate. Outliers are rejected by a chi-square gate (chi2_gate: 95 %, 2 dof = 5.991 by
+default; the front end passes camera.gate_chi2, 10 sigma), decided once at the first linearisation
+(the prior) and then frozen. gate="fit" (the default when the
+prior covariance P is given): the gate tests the residual left after a robust fit of the pose to
+all valid features, e' = e + H dx with dx the Huber-IRLS MAP step from the prior,
+dx = -(P^-1 + A_w)^-1 b_w (a few reweightings of the linearisation at the prior), on
+e'^T Sigma^-1 e'. gate="prior" (or no P given): the innovation e^T S^-1 e at the prior, S = Sigma +
+H P H^T (Sigma without P). The innovation gate trusts P: where P is over-confident (after a LiDAR
+blackout the filter believed its position to 1 mm with 4 cm of drift) it rejects the landmarks
+that disagree with the drifted pose, which are the ones that could correct it; a feature that
+disagrees with the robust fit of the others is an outlier whatever P says. The survivors get a
+Huber weight on the Mahalanobis norm r = sqrt(e^T Sigma^-1 e) (w = 1 for r <= k, else k / r),
+recomputed at every iterate (IRLS).
 
 Reduction (NumPy, vectorised): A = sum w H^T Sigma^-1 H, b = sum w H^T Sigma^-1 e,
 sq_sum = sum w e^T Sigma^-1 e, on columns [r_GI, p_GI(, r_IC, p_IC)] of state.LAYOUT.
@@ -124,7 +132,9 @@ class CameraReprojModel:
     pixel_noise_px: sigma of a pixel measurement (px); huber_px: Huber threshold on the
     Mahalanobis norm (in sigmas; None/0 = plain least squares); chi2_gate: gate on e^T S^-1 e
     (None/0 = off); estimate_extrinsic: include the [r_IC, p_IC] columns; prior_cov: the 21x21
-    prior P (FilterState.P) for the innovation gate; min_features: fewer usable features -> None.
+    prior P (FilterState.P) for the gate; min_features: fewer usable features -> None; gate: "fit"
+    (gate the residuals left by a robust fit from the prior; needs prior_cov, else as "prior") or
+    "prior" (the innovation at the prior), see the module doc.
     """
 
     name = "camera"
@@ -133,7 +143,7 @@ class CameraReprojModel:
                  huber_px: float | None = 1.5, chi2_gate: float | None = CHI2_95_2DOF,
                  estimate_extrinsic: bool = True, *, prior_cov: np.ndarray | None = None,
                  min_features: int = 5, min_depth_m: float = 0.05, border_px: float = 0.0,
-                 anchors: LandmarkAnchors | None = None):
+                 anchors: LandmarkAnchors | None = None, gate: str = "fit"):
         if not np.isfinite(pixel_noise_px) or pixel_noise_px <= 0.0:
             raise EstimatorError(f"camera pixel noise must be positive, got {pixel_noise_px} px "
                                  "(set camera.pixel_noise_px > 0)")
@@ -153,6 +163,9 @@ class CameraReprojModel:
         self.min_depth_m = float(min_depth_m)
         self.border_px = float(border_px)
         self.anchors = anchors if anchors is not None and np.any(anchors.valid) else None
+        if gate not in ("fit", "prior"):
+            raise EstimatorError(f"camera gate must be 'fit' or 'prior', got {gate!r} (camera.gate)")
+        self.gate = gate
         self.gate_mask: np.ndarray | None = None      # frozen at the first call
         self.calls = 0
         self.n_used = 0
@@ -185,9 +198,12 @@ class CameraReprojModel:
         return e, H, Sigma, valid
 
     def _gate(self, e, H, Sigma, valid) -> np.ndarray:
-        """Chi-square gate at the prior (innovation covariance when the prior P is known)."""
+        """Chi-square gate at the prior: on the residuals after the robust fit (gate "fit" with the
+        prior P known) or on the innovation (gate "prior"; S = Sigma without P)."""
         if self.chi2_gate is None:
             return np.ones(e.shape[0], bool)
+        if self.gate == "fit" and self.prior_cov is not None:
+            return self._gate_after_fit(e, H, Sigma, valid)
         S = Sigma.copy()
         if self.prior_cov is not None:
             Pc = self.prior_cov[np.ix_(self.cols, self.cols)]
@@ -195,6 +211,40 @@ class CameraReprojModel:
             S = S + Hv @ Pc @ np.transpose(Hv, (0, 2, 1))
         ev = np.where(valid[:, None], e, 0.0)
         d2 = np.einsum("ni,nij,nj->n", ev, _inv2(S), ev)
+        return d2 <= self.chi2_gate
+
+    def _gate_after_fit(self, e, H, Sigma, valid, reweights: int = 2) -> np.ndarray:
+        """Gate "fit": e'^T Sigma^-1 e' <= chi2 with e' = e + H dx, dx the MAP step from the prior
+        over all valid features, Huber-weighted (IRLS, `reweights` passes, weights from e').
+        Works on whitened rows L^T e, L^T H (Sigma^-1 = L L^T, closed-form 2x2 Cholesky)."""
+        ok = np.flatnonzero(valid)
+        d2 = np.full(e.shape[0], np.inf)
+        if ok.size == 0:
+            return d2 <= self.chi2_gate
+        W = _inv2(Sigma[ok])
+        a, b, c = W[:, 0, 0], W[:, 0, 1], W[:, 1, 1]
+        l11 = np.sqrt(a)
+        l21, l22 = b / l11, np.sqrt(np.maximum(c - b * b / a, 0.0))
+        Hv, ev = H[ok], e[ok]
+        Hw = np.empty_like(Hv)                                               # L^T H, L^T e
+        Hw[:, 0] = l11[:, None] * Hv[:, 0] + l21[:, None] * Hv[:, 1]
+        Hw[:, 1] = l22[:, None] * Hv[:, 1]
+        ew = np.column_stack([l11 * ev[:, 0] + l21 * ev[:, 1], l22 * ev[:, 1]])
+        Hf, m = Hw.reshape(-1, Hw.shape[2]), Hw.shape[2]
+        Pc = self.prior_cov[np.ix_(self.cols, self.cols)]
+        r = ew
+        for _ in range(max(1, reweights)):
+            w = np.ones(ok.size)
+            if self.huber is not None:                                       # Huber weights at e'
+                rn = np.sqrt(np.sum(r * r, axis=1))
+                big = rn > self.huber
+                w[big] = self.huber / rn[big]
+            ww = np.repeat(w, 2)
+            A = (Hf * ww[:, None]).T @ Hf
+            bb = Hf.T @ (ww * ew.reshape(-1))
+            dx = -Pc @ np.linalg.solve(np.eye(m) + A @ Pc, bb)                # -(P^-1 + A)^-1 b, no P^-1
+            r = ew + (Hf @ dx).reshape(-1, 2)
+        d2[ok] = np.sum(r * r, axis=1)
         return d2 <= self.chi2_gate
 
     # 2. the MeasurementModel protocol -----------------------------------------------------------

@@ -386,27 +386,47 @@ class LandmarkManager:
             # parallax / solve: a pending landmark waits for more views, a positioned one keeps its estimate
 
     def _depth_priors(self, frame: TrackFrame, depth_lookup: DepthLookup) -> int:
-        """Place still-unpositioned landmarks of this keyframe on the LiDAR map along their ray."""
+        """Place still-unpositioned landmarks of this keyframe on the LiDAR map along their ray.
+
+        All rays of the keyframe go to the lookup at once when it has `lookup_rays(ray_origin_G,
+        ray_dirs_G) -> depths (N,) m, NaN = none` (LidarDepthLookup), else one call per ray; the
+        same numbers either way (the rays are built row by row as before)."""
         kf = self.window[-1]
-        n = 0
-        sigma_n = self.cfg.pixel_noise_px / self.camera.focal_px
         movable = ("pending",) if getattr(self.cfg, "depth_prior_over_triangulation", False) else ("pending", "depth_prior")
-        for k, i in enumerate(frame.ids):
-            lm = self.landmarks[int(i)]
-            if lm.status not in movable:
-                continue
+        lms = self.landmarks
+        rows = [k for k, i in enumerate(frame.ids.tolist()) if lms[i].status in movable]
+        if not rows:
+            return 0
+        # 1. unit rays in G, row by row (the arithmetic of the former per-landmark loop)
+        U = np.empty((len(rows), 3))
+        for j, k in enumerate(rows):
             ray_C = np.array([frame.xy[k, 0], frame.xy[k, 1], 1.0])
-            u = kf.R_GC @ (ray_C / np.linalg.norm(ray_C))
-            depth = depth_lookup(kf.p_GC.copy(), u.copy())
-            if depth is None or not np.isfinite(depth) or not (self.cfg.landmark_min_depth_m <= depth
-                                                                <= self.cfg.landmark_max_depth_m):
-                continue
-            uu = np.outer(u, u)
-            lm.P_G = kf.p_GC + float(depth) * u
-            lm.cov_G = self.cfg.depth_prior_std_m ** 2 * uu + (float(depth) * sigma_n) ** 2 * (np.eye(3) - uu)
-            lm.status = "depth_prior"
-            n += 1
-        return n
+            U[j] = kf.R_GC @ (ray_C / np.linalg.norm(ray_C))
+        # 2. depths along them
+        batch = getattr(depth_lookup, "lookup_rays", None)
+        if batch is not None:
+            depth = np.asarray(batch(kf.p_GC.copy(), U.copy()), np.float64)
+        else:
+            got = [depth_lookup(kf.p_GC.copy(), u.copy()) for u in U]
+            depth = np.array([np.nan if d is None else float(d) for d in got], np.float64)
+        with np.errstate(invalid="ignore"):
+            c = self.cfg
+            ok = np.isfinite(depth) & (c.landmark_min_depth_m <= depth) & (depth <= c.landmark_max_depth_m)
+        sel = np.flatnonzero(ok)
+        if not sel.size:
+            return 0
+        # 3. positions and covariances: depth_prior_std^2 along the ray, (depth sigma_n)^2 across it
+        sigma_n = self.cfg.pixel_noise_px / self.camera.focal_px
+        u, d = U[sel], depth[sel]
+        uu = u[:, :, None] * u[:, None, :]
+        P = kf.p_GC + d[:, None] * u
+        across = np.array([(float(x) * sigma_n) ** 2 for x in d])       # Python float pow, as before
+        C = self.cfg.depth_prior_std_m ** 2 * uu + across[:, None, None] * (np.eye(3) - uu)
+        ids = frame.ids[np.asarray(rows)[sel]].tolist()
+        for j, i in enumerate(ids):
+            lm = lms[i]
+            lm.P_G, lm.cov_G, lm.status = P[j].copy(), C[j].copy(), "depth_prior"
+        return int(sel.size)
 
     def _prune(self, fi: int) -> int:
         """Drop landmarks unseen for too long, pending ones without window observations, and the

@@ -7,7 +7,10 @@ keyframes of the sliding window feed the camera update and new tracks get triang
 1. KLT: the previous frame's features are tracked into this image (cv2.calcOpticalFlowPyrLK,
    optionally started from a rotation-compensated prediction) and back again; a track survives
    when both passes converge, the forward-backward error is <= fb_max_err_px and it stays inside
-   the image.
+   the image. The backward pass starts at the previous positions, so it runs on
+   camera.klt_backward_levels pyramid levels, and a forward pass started from the rotation
+   prediction on camera.klt_levels_predicted (both -1 = klt_levels; OpenCV's Python binding
+   rebuilds both images' pyramids at every call, it cannot take prebuilt ones).
 2. RANSAC: an essential matrix is fitted to the surviving pairs in undistorted normalised
    coordinates (threshold ransac_threshold_px / focal); outliers are dropped.
 3. Spacing: tracks closer than min_feature_dist_px to a longer track are dropped.
@@ -57,6 +60,8 @@ _MIN_RANSAC_POINTS = 8
 # frames (tracking 0.64-0.73x the time, same process). 1.0 / 1 = the former behaviour.
 _REDETECT_RATIO = 0.7              # ordinary frames detect when fewer tracks than this x max_features
 _REDETECT_EVERY = 4                # ... or when this many frames passed since the last detection
+_BACKWARD_LEVELS = 0               # camera.klt_backward_levels: pyramid levels of the backward pass (-1 = klt_levels)
+_PREDICTED_LEVELS = -1             # camera.klt_levels_predicted: forward levels from a rotation prediction (-1 = all)
 
 
 def to_gray(image: np.ndarray, encoding: str = "mono8") -> np.ndarray:
@@ -135,6 +140,12 @@ class FeatureTracker:
         self._clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)) if clahe else None
         self._fast = cv2.FastFeatureDetector_create(int(self.cfg.fast_threshold), True)
         self._lk = _lk_params(self.cfg)
+        # backward (forward-backward check) pass: started at the previous positions, so it needs no
+        # coarse pyramid levels to find them again (see _BACKWARD_LEVELS)
+        self._lk_back = dict(self._lk, maxLevel=_levels(self.cfg, "klt_backward_levels", _BACKWARD_LEVELS))
+        # forward pass started from the rotation prediction (R_prev_cur given): its error is the
+        # translation's parallax only, so fewer levels reach it (see _PREDICTED_LEVELS)
+        self._lk_pred = dict(self._lk, maxLevel=_levels(self.cfg, "klt_levels_predicted", _PREDICTED_LEVELS))
         self.reset()
 
     def reset(self) -> None:
@@ -217,11 +228,11 @@ class FeatureTracker:
             counts.update(lost_klt=0, lost_fb=0)
             return np.zeros(n, bool), np.zeros((0, 2))
         p0 = self._px.astype(np.float32).reshape(-1, 1, 2)
-        flags, init = 0, None
+        flags, init, lk = 0, None, self._lk
         if R_prev_cur is not None:
             init = self._predict(np.asarray(R_prev_cur, np.float64)).astype(np.float32).reshape(-1, 1, 2)
-            flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev_img, img, p0, init, flags=flags, **self._lk)
+            flags, lk = cv2.OPTFLOW_USE_INITIAL_FLOW, self._lk_pred
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev_img, img, p0, init, flags=flags, **lk)
         p1 = p1.reshape(-1, 2).astype(np.float64)
         ok_klt = (st1.ravel() == 1) & np.isfinite(p1).all(axis=1)
         inside = np.zeros(n, bool)
@@ -231,7 +242,7 @@ class FeatureTracker:
         sel = np.flatnonzero(inside)
         if sel.size:
             p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._prev_img, p1[sel].astype(np.float32).reshape(-1, 1, 2),
-                                                   p0[sel].copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self._lk)
+                                                   p0[sel].copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self._lk_back)
             fb = np.linalg.norm(p0b.reshape(-1, 2).astype(np.float64) - self._px[sel], axis=1)
             ok_fb[sel] = (st2.ravel() == 1) & (fb <= self.cfg.fb_max_err_px)
         keep = ok_fb
@@ -384,10 +395,17 @@ def _lk_params(cfg: CameraConfig) -> dict:
     return dict(winSize=(win, win), maxLevel=int(cfg.klt_levels), criteria=crit)
 
 
+def _levels(cfg: CameraConfig, name: str, default: int) -> int:
+    """Pyramid levels of a KLT pass from the option `name` (-1 = klt_levels; at most klt_levels)."""
+    levels, n = int(cfg.klt_levels), int(getattr(cfg, name, default))
+    return levels if n < 0 else min(n, levels)
+
+
 def klt_match(img_a: np.ndarray, img_b: np.ndarray, px_a: np.ndarray, config: CameraConfig | None = None,
               px_b_init: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal KLT of pixels `px_a` (N, 2) from grey image a into b (e.g. a stereo pair) with the
-    forward-backward check of `config`. Returns (px_b (N, 2), ok (N,) bool)."""
+    forward-backward check of `config` (the backward pass with camera.klt_backward_levels levels, as
+    in FeatureTracker). Returns (px_b (N, 2), ok (N,) bool)."""
     cfg = config or CameraConfig()
     lk = _lk_params(cfg)
     px_a = np.asarray(px_a, np.float64).reshape(-1, 2)
@@ -397,8 +415,9 @@ def klt_match(img_a: np.ndarray, img_b: np.ndarray, px_a: np.ndarray, config: Ca
     init = None if px_b_init is None else np.asarray(px_b_init, np.float32).reshape(-1, 1, 2)
     flags = 0 if init is None else cv2.OPTFLOW_USE_INITIAL_FLOW
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(to_gray(img_a), to_gray(img_b), p0, init, flags=flags, **lk)
+    lk_back = dict(lk, maxLevel=_levels(cfg, "klt_backward_levels", _BACKWARD_LEVELS))
     p0b, st2, _ = cv2.calcOpticalFlowPyrLK(to_gray(img_b), to_gray(img_a), p1, p0.copy(),
-                                           flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+                                           flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk_back)
     p1 = p1.reshape(-1, 2).astype(np.float64)
     fb = np.linalg.norm(p0b.reshape(-1, 2) - px_a, axis=1)
     h, w = to_gray(img_b).shape
