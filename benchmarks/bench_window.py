@@ -24,6 +24,10 @@ same order, marginalisation included) and reports the per-solve times of both, e
     nice -n 10 python3 benchmarks/bench_window.py --capture /tmp/w3cache/building_s0_90_td20.mcap \
         --inputs /tmp/building_window_inputs.pkl
     python3 benchmarks/bench_window.py --replay /tmp/building_window_inputs.pkl
+
+--ref-window worktree takes window.py from the working tree for the reference too (only the solver
+modules from --ref): the A/B then isolates window_solver/window_factors changes while window.py is
+being edited. --limit N replays only the first N keyframes (quick checks).
 """
 from __future__ import annotations
 
@@ -44,23 +48,31 @@ def _args():
     ap.add_argument("--iterations", type=int, default=8)
     ap.add_argument("--blas-threads", type=int, default=1)
     ap.add_argument("--ref", default="f018da4", help="git commit of the reference solver, or none")
+    ap.add_argument("--ref-window", choices=("commit", "worktree"), default="commit",
+                    help="window.py of the reference: the commit's, or the working tree's (only the solver "
+                         "modules window_factors/window_solver from --ref: isolates solver changes)")
     ap.add_argument("--capture", type=Path, help="recording to run the estimator on (writes --inputs)")
     ap.add_argument("--inputs", type=Path, help="pickle of captured window inputs (--capture)")
     ap.add_argument("--replay", type=Path, help="pickle of captured window inputs to solve old vs new")
     ap.add_argument("--threads", type=int, default=1, help="Taichi CPU threads for --capture")
+    ap.add_argument("--limit", type=int, default=0, help="--replay: only the first LIMIT keyframes (0: all)")
     return ap.parse_args()
 
 
-def load_reference(commit: str) -> dict:
+def load_reference(commit: str, window_from_worktree: bool = False) -> dict:
     """The window modules of `commit` (git show), importable side by side with the current ones:
-    {"window_factors", "window_solver", "window"} as r2live_ti.estimator._ref_* modules."""
+    {"window_factors", "window_solver", "window"} as r2live_ti.estimator._ref_* modules. With
+    `window_from_worktree`, window.py is the working tree's (on the commit's solver modules)."""
     import importlib.util
     import subprocess
 
     mods = {}
     for name in ("window_factors", "window_solver", "window"):
-        src = subprocess.run(["git", "-C", str(REPO), "show", f"{commit}:r2live_ti/estimator/{name}.py"],
-                             capture_output=True, text=True, check=True).stdout
+        if name == "window" and window_from_worktree:
+            src = (REPO / "r2live_ti" / "estimator" / "window.py").read_text()
+        else:
+            src = subprocess.run(["git", "-C", str(REPO), "show", f"{commit}:r2live_ti/estimator/{name}.py"],
+                                 capture_output=True, text=True, check=True).stdout
         for dep in ("window_factors", "window_solver"):
             src = src.replace(f"from .{dep} import", f"from ._ref_{dep} import")
         full = f"r2live_ti.estimator._ref_{name}"
@@ -119,7 +131,7 @@ def main() -> None:
     if a.capture is not None:
         _capture(a)
         return
-    ref = load_reference(a.ref) if a.ref != "none" else None
+    ref = load_reference(a.ref, a.ref_window == "worktree") if a.ref != "none" else None
     if a.replay is not None:
         _replay(a, ref)
         return
@@ -250,6 +262,8 @@ def _replay(a, ref) -> None:
     with open(a.replay, "rb") as f:
         d = pickle.load(f)
     cfg, inputs = d["config"], d["inputs"]
+    if a.limit > 0:
+        inputs = inputs[:a.limit]
     kf0 = inputs[0][0]
     R_IC, p_IC = np.asarray(kf0.R_IC), np.asarray(kf0.p_IC)
     classes = [("new", SlidingWindow)] + ([("old", ref["window"].SlidingWindow)] if ref else [])

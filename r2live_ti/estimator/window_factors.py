@@ -36,18 +36,124 @@ globals prior and the marginalisation prior), landmark priors (front-end P_G, co
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from ..errors import EstimatorError
-from ..geometry.so3 import exp_so3, jr, jr_inv, log_so3, skew
+from ..geometry.so3 import _SERIES_ANGLE, exp_so3, jr_inv_single, log_so3, log_so3_single
 
 __all__ = ["reprojection_factor", "huber_weights", "huber_cost", "sqrt_information",
            "PosePrior", "LinearPrior", "inv3_batch", "ReprojectionTerms", "ImuEdges",
-           "imu_edges_linearize", "reprojection_sorted"]
+           "imu_edges_linearize", "imu_edges_jacobian", "reprojection_sorted", "exp_so3_batch", "log_so3_batch",
+           "jr_batch", "jr_inv_batch", "exp_and_jr_batch"]
 
 _MIN_Z = 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# SO(3) for small batches (K keyframes, E edges): geometry.so3's formulas with fewer temporaries
+# (NumPy call overhead dominates at these sizes). I + a [r]x + b [r]x^2 with [r]x^2 = r r^T - |r|^2 I
+# (as geometry.so3's single-element forms); the coefficients' Taylor series below _SERIES_ANGLE.
+# --------------------------------------------------------------------------------------------
+
+_SKEW9 = np.zeros((3, 9))                     # r @ _SKEW9 = [r]x flattened (row-major)
+_SKEW9[2, 1], _SKEW9[1, 2], _SKEW9[0, 5] = -1.0, 1.0, -1.0
+_SKEW9[2, 3], _SKEW9[1, 6], _SKEW9[0, 7] = 1.0, -1.0, 1.0
+_EYE9 = np.eye(3).reshape(9)
+
+
+def _poly_batch(r: np.ndarray, t2: np.ndarray, a, b: np.ndarray) -> np.ndarray:
+    """I + a [r]x + b [r]x^2 for r (n, 3) with t2 = |r|^2; a scalar or (n,), b (n,) -> (n, 3, 3)."""
+    n = r.shape[0]
+    outer = (r[:, :, None] * r[:, None, :]).reshape(n, 9) - t2[:, None] * _EYE9
+    a = a[:, None] if np.ndim(a) else a
+    return (_EYE9 + a * (r @ _SKEW9) + b[:, None] * outer).reshape(n, 3, 3)
+
+
+def _series_AB(t2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """sin t / t and (1 - cos t) / t^2 by their Taylor series (t < _SERIES_ANGLE: the first omitted
+    terms, t^8/9! and t^8/10!, are below 1.1e-16)."""
+    A = 1.0 - t2 / 6.0 + t2 * t2 / 120.0 - t2 * t2 * t2 / 5040.0
+    B = 0.5 - t2 / 24.0 + t2 * t2 / 720.0 - t2 * t2 * t2 / 40320.0
+    return A, B
+
+
+def _exact_AB(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    h = np.sinc(t / (2.0 * np.pi))
+    return np.sinc(t / np.pi), 0.5 * h * h
+
+
+def _series_C(t2: np.ndarray) -> np.ndarray:
+    return 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0 - t2 * t2 * t2 / 362880.0
+
+
+def _series_D(t2: np.ndarray) -> np.ndarray:
+    return 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2 * t2 * t2 / 1209600.0
+
+
+_SERIES_T2 = _SERIES_ANGLE * _SERIES_ANGLE
+
+
+def exp_so3_batch(r: np.ndarray) -> np.ndarray:
+    """geometry.so3.exp_so3 for r (n, 3) (rad): I + A [r]x + B [r]x^2, A = sin t/t, B = (1 - cos t)/t^2."""
+    t2 = np.einsum("ni,ni->n", r, r)
+    A, B = _series_AB(t2) if np.all(t2 < _SERIES_T2) else _exact_AB(np.sqrt(t2))
+    return _poly_batch(r, t2, A, B)
+
+
+def exp_and_jr_batch(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(exp_so3_batch(r), jr_batch(r)) sharing |r|^2, [r]x and [r]x^2 (the IMU bias-correction
+    rotation: Exp(J_R_bg dbg) and its right Jacobian)."""
+    n = r.shape[0]
+    t2 = np.einsum("ni,ni->n", r, r)
+    if not np.all(t2 < _SERIES_T2):
+        return exp_so3_batch(r), jr_batch(r)
+    A, B = _series_AB(t2)
+    K = r @ _SKEW9
+    K2 = (r[:, :, None] * r[:, None, :]).reshape(n, 9) - t2[:, None] * _EYE9
+    return ((_EYE9 + A[:, None] * K + B[:, None] * K2).reshape(n, 3, 3),
+            (_EYE9 - B[:, None] * K + _series_C(t2)[:, None] * K2).reshape(n, 3, 3))
+
+
+def jr_batch(r: np.ndarray) -> np.ndarray:
+    """geometry.so3.jr for r (n, 3): I - B [r]x + C [r]x^2, C = (t - sin t)/t^3."""
+    t2 = np.einsum("ni,ni->n", r, r)
+    if np.all(t2 < _SERIES_T2):
+        return _poly_batch(r, t2, -_series_AB(t2)[1], _series_C(t2))
+    t = np.sqrt(t2)
+    small = t < _SERIES_ANGLE
+    ts = np.where(small, 1.0, t)
+    C = np.where(small, _series_C(t2), (ts - np.sin(ts)) / (ts * ts * ts))
+    return _poly_batch(r, t2, -_exact_AB(t)[1], C)
+
+
+def jr_inv_batch(r: np.ndarray) -> np.ndarray:
+    """geometry.so3.jr_inv (R2LIVE eq. 23) for r (n, 3): I + 1/2 [r]x + D [r]x^2,
+    D = 1/t^2 - (1 + cos t)/(2 t sin t)."""
+    t2 = np.einsum("ni,ni->n", r, r)
+    if np.all(t2 < _SERIES_T2):
+        return _poly_batch(r, t2, 0.5, _series_D(t2))
+    t = np.sqrt(t2)
+    small = t < _SERIES_ANGLE
+    ts = np.where(small, 1.0, t)
+    D = np.where(small, _series_D(t2), 1.0 / (ts * ts) - 1.0 / (2.0 * ts * np.tan(0.5 * ts)))
+    return _poly_batch(r, t2, 0.5, D)
+
+
+def log_so3_batch(R: np.ndarray) -> np.ndarray:
+    """geometry.so3.log_so3 for R (n, 3, 3): its antisymmetric route r = t / sin t vee(R) when every
+    angle is at most pi/2 (the window's residual rotations), geometry.so3.log_so3 otherwise."""
+    n = R.shape[0]
+    Rf = R.reshape(n, 9)
+    c = 0.5 * (Rf[:, 0] + Rf[:, 4] + Rf[:, 8] - 1.0)
+    if np.any(c < 0.0) or not np.all(np.isfinite(c)):
+        return log_so3(R)
+    w = 0.5 * (Rf[:, [7, 2, 3]] - Rf[:, [5, 6, 1]])               # vee(R) = sin(t) axis
+    s = np.sqrt(np.einsum("ni,ni->n", w, w))
+    t = np.arctan2(s, c)
+    zero = s == 0.0
+    return (np.where(zero, 1.0, t / np.where(zero, 1.0, s)))[:, None] * w
 
 
 def inv3_batch(M: np.ndarray) -> np.ndarray:
@@ -96,13 +202,17 @@ def _project(p_I, R_IC, p_IC, xy, vel, dtd_s, S):
     return p_C, iz, proj, _apply2(S, e)
 
 
-def _whitened_projection_jacobian(S, iz, proj, R_IC):
-    """S J_n (n, 2, 3) with J_n = [[1/z, 0, -x/z], [0, 1/z, -y/z]] (x, y = proj), and S J_n R_IC^T."""
+def _whitened_projection_jacobian(S, iz, proj, R_IC, out: np.ndarray | None = None):
+    """S J_n (n, 2, 3) with J_n = [[1/z, 0, -x/z], [0, 1/z, -y/z]] (x, y = proj), and S J_n R_IC^T.
+    `out` (n, 2, 2, 3): S J_n R_IC^T written to out[:, :, 0] and S J_n to out[:, :, 1] (views returned)."""
     n = iz.shape[0]
-    SJ = np.empty((n, 2, 3))
+    if out is None:
+        out = np.empty((n, 2, 2, 3))
+    SJ, SJ_CI = out[:, :, 1], out[:, :, 0]
     SJ[:, :, 0:2] = S * iz[:, None, None]
     SJ[:, :, 2] = -_apply2(S, proj) * iz[:, None]
-    return SJ, (SJ.reshape(-1, 3) @ R_IC.T).reshape(n, 2, 3)
+    np.matmul(SJ.reshape(2 * n, 3), R_IC.T, out=SJ_CI.reshape(2 * n, 3))   # views: out is C-contiguous
+    return SJ, SJ_CI
 
 
 def _apply2(S: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -136,16 +246,17 @@ def reprojection_factor(P_G, R_GI, p_GI, R_IC, p_IC, xy, vel, dtd_s, S, jacobian
 
 
 def _cross_rows_into(out: np.ndarray, a: np.ndarray, p: np.ndarray) -> None:
-    """out (n, 2, 3) = rows of a (n, 2, 3) crossed with p (n, 3) (as `_cross_rows`, no stacking)."""
-    a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
-    p0, p1, p2 = p[:, 0:1], p[:, 1:2], p[:, 2:3]
-    out[:, :, 0] = a1 * p2 - a2 * p1
-    out[:, :, 1] = a2 * p0 - a0 * p2
-    out[:, :, 2] = a0 * p1 - a1 * p0
+    """out (..., 3) = a (..., 3) x p (broadcast against a), written in place (as `_cross_rows`,
+    no stacking)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    p0, p1, p2 = p[..., 0], p[..., 1], p[..., 2]
+    out[..., 0] = a1 * p2 - a2 * p1
+    out[..., 1] = a2 * p0 - a0 * p2
+    out[..., 2] = a0 * p1 - a1 * p0
 
 
 def reprojection_sorted(P_G, R_GI, p_GI, bounds, R_IC, p_IC, xy, vel, dtd_s, S, jacobians: bool = True,
-                        out: np.ndarray | None = None):
+                        out: np.ndarray | None = None, J_td: np.ndarray | None = None):
     """`reprojection_factor` for observations sorted by keyframe (the solver's fast path; same
     maths, parity-tested): R_GI (K, 3, 3), p_GI (K, 3) the keyframes, bounds (K + 1,) the
     observation range [bounds[k], bounds[k+1]) of keyframe k; the other arguments per
@@ -154,9 +265,11 @@ def reprojection_sorted(P_G, R_GI, p_GI, bounds, R_IC, p_IC, xy, vel, dtd_s, S, 
 
     Returns (r (n, 2), depth (n,), J (n, 2, 16) or None) with J's columns [dr_GI, dp_GI (6) |
     dr_IC, dp_IC, dt_d (7) | P_G (3)] (the J_pose | J_glob | J_P of `ReprojectionTerms`).
-    `out` (n, 2, >= 16): written in place (its first 16 columns) and returned as J."""
+    `out` (n, 2, >= 16): written in place (its first 16 columns) and returned as J. `J_td` (n, 2):
+    the dt_d column -S vel when the caller has it (it is constant during a solve)."""
     n, K = P_G.shape[0], R_GI.shape[0]
-    p_I = np.empty((n, 3))
+    pp = np.empty((n, 2, 3))                                         # [p_I, p_C] side by side
+    p_I = pp[:, 0]
     for k in range(K):
         a, b = bounds[k], bounds[k + 1]
         if b > a:
@@ -165,18 +278,22 @@ def reprojection_sorted(P_G, R_GI, p_GI, bounds, R_IC, p_IC, xy, vel, dtd_s, S, 
     z = p_C[:, 2]
     if not jacobians:
         return r, z, None
-    SJ, SJ_CI = _whitened_projection_jacobian(S, iz, proj, R_IC)    # S J_n, S J_n R_IC^T
+    pp[:, 1] = p_C
+    aa = np.empty((n, 2, 2, 3))                                      # [S J_n R_IC^T, S J_n] per row
+    SJ, SJ_CI = _whitened_projection_jacobian(S, iz, proj, R_IC, out=aa)
     J = np.empty((n, 2, 16)) if out is None else out
-    JP = J[:, :, 13:16]
+    if not J.flags.c_contiguous or J.shape[:2] != (n, 2) or J.shape[2] < 16:
+        raise ValueError(f"reprojection_sorted: out must be a C-contiguous ({n}, 2, >= 16) array, got {J.shape}")
+    JP = J[:, :, 13:16].reshape(2 * n, 3)                            # views (J is C-contiguous)
     for k in range(K):
         a, b = bounds[k], bounds[k + 1]
         if b > a:                                                    # eq. (18) on the normalised plane
-            JP[a:b] = (SJ_CI[a:b].reshape(-1, 3) @ R_GI[k].T).reshape(b - a, 2, 3)
-    _cross_rows_into(J[:, :, 0:3], SJ_CI, p_I)                      # eq. (17), dr_GI
-    np.negative(JP, out=J[:, :, 3:6])                                # dp_GI
-    _cross_rows_into(J[:, :, 6:9], SJ, p_C)                          # dr_IC
+            np.matmul(SJ_CI[a:b].reshape(-1, 3), R_GI[k].T, out=JP[2 * a:2 * b])
+    # eq. (17) dr_GI = S J_n R_IC^T [p_I]x and dr_IC = S J_n [p_C]x: columns 0:3 and 6:9 at once
+    _cross_rows_into(J[:, :, :9].reshape(n, 2, 3, 3)[:, :, ::2, :], aa, pp[:, None])
+    np.negative(J[:, :, 13:16], out=J[:, :, 3:6])                    # dp_GI
     np.negative(SJ_CI, out=J[:, :, 9:12])                            # dp_IC
-    J[:, :, 12] = -_apply2(S, vel)                                   # dt_d through the feature velocity
+    J[:, :, 12] = -_apply2(S, vel) if J_td is None else J_td         # dt_d through the feature velocity
     return r, z, J
 
 
@@ -190,38 +307,44 @@ def imu_edges_linearize(E: "ImuEdges", Ri, pi, vi, bgi, bai, Rj, pj, vj, bgj, ba
         r_bg = b_g_j - b_g_i, r_ba = b_a_j - b_a_i,   dbg = b_g_i - b_g_lin, dba = b_a_i - b_a_lin
 
     States as arrays (E, 3, 3) / (E, 3). Returns r (E, 15), Ji (E, 15, 15), Jj (E, 15, 15)."""
+    r, J = imu_edges_jacobian(E, Ri, pi, vi, bgi, bai, Rj, pj, vj, bgj, baj, g_G)
+    return r, J[:, :, :15], J[:, :, 15:]
+
+
+def imu_edges_jacobian(E: "ImuEdges", Ri, pi, vi, bgi, bai, Rj, pj, vj, bgj, baj, g_G,
+                       out: np.ndarray | None = None):
+    """`imu_edges_linearize` with the Jacobians side by side: (r (E, 15), J (E, 15, 30) = [Ji | Jj]).
+    `out` (E, 15, >= 30): J is written into its first 30 columns. The constant blocks (bias
+    Jacobians, identities) come from E's template (`ImuEdges.jacobian_template`)."""
     T = E.dt[:, None]
+    n = E.dt.size
     dbg, dba = bgi - E.bg_lin, bai - E.ba_lin
     phi = np.einsum("eij,ej->ei", E.J_R_bg, dbg)
-    E_phi, Jr_phi = exp_so3(phi), jr(phi)
     Rt = np.transpose(Ri, (0, 2, 1))
-    M = np.transpose(E.dR @ E_phi, (0, 2, 1)) @ Rt @ Rj              # Exp(r_R)
-    u_p = np.einsum("eij,ej->ei", Rt, pj - pi - vi * T - 0.5 * g_G * T * T)
-    u_v = np.einsum("eij,ej->ei", Rt, vj - vi - g_G * T)
-    n = E.dt.size
+    E_phi, Jr_phi = exp_and_jr_batch(phi)
+    M = np.transpose(E.dR @ E_phi, (0, 2, 1)) @ Rt @ Rj               # Exp(r_R)
+    u = np.empty((n, 2, 3))
+    u[:, 0] = pj - pi - vi * T - 0.5 * g_G * T * T
+    u[:, 1] = vj - vi - g_G * T
+    u = np.matmul(u, Ri)                                               # rows R_i^T (.): u_p, u_v
     r = np.empty((n, 15))
-    r[:, 0:3] = e = log_so3(M)
-    r[:, 3:6] = u_p - (E.dp + np.einsum("eij,ej->ei", E.J_p_bg, dbg) + np.einsum("eij,ej->ei", E.J_p_ba, dba))
-    r[:, 6:9] = u_v - (E.dv + np.einsum("eij,ej->ei", E.J_v_bg, dbg) + np.einsum("eij,ej->ei", E.J_v_ba, dba))
+    r[:, 0:3] = e = log_so3_batch(M)
+    r[:, 3:9] = u.reshape(n, 6) - (E.dpv + np.einsum("eij,ej->ei", E.J_pv_b, np.concatenate([dbg, dba], axis=1)))
     r[:, 9:12] = bgj - bgi
     r[:, 12:15] = baj - bai
-    Jinv = jr_inv(e)
-    I3 = np.eye(3)
-    Ji, Jj = np.zeros((n, 15, 15)), np.zeros((n, 15, 15))
-    Ji[:, 0:3, 0:3] = -Jinv @ np.transpose(Rj, (0, 2, 1)) @ Ri
-    Ji[:, 0:3, 9:12] = -Jinv @ np.transpose(M, (0, 2, 1)) @ Jr_phi @ E.J_R_bg
-    Jj[:, 0:3, 0:3] = Jinv
-    Ji[:, 3:6, 0:3] = skew(u_p)
-    Ji[:, 3:6, 3:6], Ji[:, 3:6, 6:9] = -Rt, -Rt * T[:, :, None]
-    Ji[:, 3:6, 9:12], Ji[:, 3:6, 12:15] = -E.J_p_bg, -E.J_p_ba
-    Jj[:, 3:6, 3:6] = Rt
-    Ji[:, 6:9, 0:3] = skew(u_v)
-    Ji[:, 6:9, 6:9] = -Rt
-    Ji[:, 6:9, 9:12], Ji[:, 6:9, 12:15] = -E.J_v_bg, -E.J_v_ba
-    Jj[:, 6:9, 6:9] = Rt
-    Ji[:, 9:12, 9:12] = Ji[:, 12:15, 12:15] = -I3
-    Jj[:, 9:12, 9:12] = Jj[:, 12:15, 12:15] = I3
-    return r, Ji, Jj
+    Jinv = jr_inv_batch(e)
+    J = out[:, :, :30] if out is not None else np.empty((n, 15, 30))
+    J[...] = E.jacobian_template()
+    J[:, 0:3, 0:3] = -Jinv @ np.transpose(Rj, (0, 2, 1)) @ Ri
+    J[:, 0:3, 9:12] = -Jinv @ np.transpose(M, (0, 2, 1)) @ Jr_phi @ E.J_R_bg
+    J[:, 0:3, 15:18] = Jinv
+    sk = (u @ _SKEW9).reshape(n, 2, 3, 3)                              # [u_p]x, [u_v]x
+    J[:, 3:6, 0:3], J[:, 6:9, 0:3] = sk[:, 0], sk[:, 1]
+    nRt = -Rt
+    J[:, 3:6, 3:6] = J[:, 6:9, 6:9] = nRt
+    J[:, 3:6, 6:9] = nRt * T[:, :, None]
+    J[:, 3:6, 18:21] = J[:, 6:9, 21:24] = Rt
+    return r, J
 
 
 @dataclass
@@ -242,9 +365,40 @@ class ImuEdges:
     J_p_bg: np.ndarray
     J_p_ba: np.ndarray
     L: np.ndarray
+    _derived: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def subset(self, mask: np.ndarray) -> "ImuEdges":
-        return ImuEdges(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
+        return ImuEdges(*(getattr(self, f.name)[mask] for f in fields(self) if f.init))
+
+    @property
+    def dpv(self) -> np.ndarray:
+        """[dp, dv] (E, 6)."""
+        d = self._derived.get("dpv")
+        if d is None:
+            d = self._derived["dpv"] = np.concatenate([self.dp, self.dv], axis=1)
+        return d
+
+    @property
+    def J_pv_b(self) -> np.ndarray:
+        """[[J_p_bg, J_p_ba], [J_v_bg, J_v_ba]] (E, 6, 6): d [dp, dv] / d [b_g, b_a]."""
+        d = self._derived.get("J_pv_b")
+        if d is None:
+            d = self._derived["J_pv_b"] = np.concatenate([np.concatenate([self.J_p_bg, self.J_p_ba], axis=2),
+                                                          np.concatenate([self.J_v_bg, self.J_v_ba], axis=2)], axis=1)
+        return d
+
+    def jacobian_template(self) -> np.ndarray:
+        """(E, 15, 30) [Ji | Jj] with the state-independent blocks filled (bias Jacobians of r_p and
+        r_v, the bias random-walk identities) and zeros elsewhere."""
+        t = self._derived.get("template")
+        if t is None:
+            t = np.zeros((self.dt.size, 15, 30))
+            t[:, 3:9, 9:15] = -self.J_pv_b
+            I3 = np.eye(3)
+            t[:, 9:12, 9:12] = t[:, 12:15, 12:15] = -I3
+            t[:, 9:12, 24:27] = t[:, 12:15, 27:30] = I3
+            self._derived["template"] = t
+        return t
 
     @classmethod
     def stack(cls, items: list) -> "ImuEdges":
@@ -295,12 +449,12 @@ class PosePrior:
 
     def evaluate(self, R_GI: np.ndarray, p_GI: np.ndarray, jacobians: bool = True):
         """(r (6,), J (6, 6) on [dr_GI, dp_GI] or None)."""
-        d = np.concatenate([log_so3(self.R_0.T @ R_GI), p_GI - self.p_0])
+        d = np.concatenate([log_so3_single(self.R_0.T @ R_GI), p_GI - self.p_0])
         r = self.L @ d
         if not jacobians:
             return r, None
         J = self.L.copy()
-        J[:, 0:3] = self.L[:, 0:3] @ jr_inv(d[0:3])
+        J[:, 0:3] = self.L[:, 0:3] @ jr_inv_single(d[0:3])
         return r, J
 
 
@@ -335,18 +489,32 @@ class LinearPrior:
         r0 = (V.T @ (g / d)) / sq
         return cls(J0, r0, [np.array(b, np.float64) for b in x_lin], tuple(rot_blocks))
 
+    def _layout(self) -> list:
+        """Per block (start, end, is_rotation, linearisation value (flattened for vectors)), cached."""
+        lay = self.__dict__.get("_lay")
+        if lay is None:
+            lay, col = [], 0
+            for i, b0 in enumerate(self.x_lin):
+                rot = i in self.rot_blocks
+                n = 3 if rot else b0.size
+                lay.append((col, col + n, rot, b0 if rot else b0.reshape(-1)))
+                col += n
+            self.__dict__["_lay"] = lay
+        return lay
+
     def tangent(self, x: list) -> tuple[np.ndarray, list]:
         """dx = x (-) x_lin (flattened) and the per-block right Jacobians (None for vector blocks)."""
-        parts, jac = [], []
-        for i, (b, b0) in enumerate(zip(x, self.x_lin)):
-            if i in self.rot_blocks:
-                d = log_so3(b0.T @ b)
-                parts.append(d)
-                jac.append(jr_inv(d))
+        lay = self._layout()
+        dx, jac = np.empty(lay[-1][1] if lay else 0), []
+        for (a, b, rot, b0), blk in zip(lay, x):
+            if rot:
+                d = log_so3_single(b0.T @ blk)
+                dx[a:b] = d
+                jac.append(jr_inv_single(d))
             else:
-                parts.append(np.atleast_1d(np.asarray(b, np.float64) - b0).reshape(-1))
+                dx[a:b] = np.ravel(blk) - b0
                 jac.append(None)
-        return np.concatenate(parts), jac
+        return dx, jac
 
     def evaluate(self, x: list, jacobians: bool = True):
         """(r (m,), J (m, d) or None) at the blocks x."""
@@ -355,12 +523,9 @@ class LinearPrior:
         if not jacobians:
             return r, None
         J = self.J0.copy()
-        col = 0
-        for b0, Jb in zip(self.x_lin, jac):
-            n = 3 if Jb is not None else b0.size
-            if Jb is not None:
-                J[:, col:col + 3] = self.J0[:, col:col + 3] @ Jb
-            col += n
+        for (a, _, rot, _), Jb in zip(self._layout(), jac):
+            if rot:
+                J[:, a:a + 3] = self.J0[:, a:a + 3] @ Jb
         return r, J
 
 

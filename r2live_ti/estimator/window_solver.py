@@ -22,12 +22,18 @@ not estimated) are dropped from the reduced system (`active`).
 Accumulation of per-observation blocks: per keyframe by one GEMM over its (contiguous)
 observations, per landmark by a fixed 0/1 CSR matrix product (deterministic order, no threads).
 Speed (NumPy overhead on small matrices dominates): the index structures of the reprojection
-factors (per-keyframe observation ranges, the per-landmark summation matrix, scatter indices into
-A) are built once per solve (`_ReproPlan`) and reused by every LM iteration; rotations by one GEMM
-per keyframe; J^T J and J^T r of a keyframe by one GEMM of [J | r]; the state-landmark block B is
-kept compact (only its non-zero rows: keyframe poses and globals, `System.Bc`; `System.B` expands
-it on demand); covariances by potrf + potri. Same maths as before to round-off (1e-10 relative,
-benchmarks/bench_window.py --ref).
+factors (per-keyframe observation ranges, the per-landmark summation matrix, flat scatter indices
+into A and B, the constant dt_d Jacobian column, a reused [J | r] buffer) are built once per solve
+(`_ReproPlan`) and reused by every LM iteration; rotations by one GEMM per keyframe; J^T J, J^T r
+and |r|^2 of a keyframe, of the pose priors, the IMU edges and the linear priors by one product of
+[J | r]; B's pose rows by one flat scatter of the per-observation blocks; the state-landmark block
+B is kept compact (only its non-zero rows: keyframe poses and globals, `System.Bc`; `System.B`
+expands it on demand); the SO(3) maps of the small batches (K keyframes, E edges) by
+window_factors' lean forms (`exp_so3_batch`, ...) and of single rotations by geometry.so3's
+single-element forms; the IMU Jacobians from a per-solve template of their constant blocks;
+flat-index scatter-adds instead of np.ix_; a Cholesky solve without index gathers when every
+variable moves; covariances by potrf + potri. Same maths as before to round-off (1e-10 relative,
+same LM iterations: benchmarks/bench_window.py --ref).
 """
 from __future__ import annotations
 
@@ -38,10 +44,10 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse
 
-from ..geometry.so3 import exp_so3, jr_inv, log_so3, normalize_rotation
+from ..geometry.so3 import exp_so3_single, normalize_rotation, normalize_rotation_near
 from .preintegration import KeyframeState
-from .window_factors import (ImuEdges, LinearPrior, huber_cost, huber_weights, imu_edges_linearize,
-                             inv3_batch, reprojection_sorted)
+from .window_factors import (ImuEdges, LinearPrior, exp_so3_batch, huber_cost, huber_weights, imu_edges_jacobian,
+                             inv3_batch, jr_inv_batch, log_so3_batch, reprojection_sorted)
 
 log = logging.getLogger(__name__)
 
@@ -82,9 +88,12 @@ class Variables:
         gl = dxs[KF_DIM * K:]
         R = self.R.copy()
         moved = np.any(d[:, 0:3] != 0.0, axis=1)               # held variables stay bit-identical
-        if moved.any():
-            R[moved] = normalize_rotation(self.R[moved] @ exp_so3(d[moved, 0:3]))
-        R_IC = normalize_rotation(self.R_IC @ exp_so3(gl[0:3])) if np.any(gl[0:3] != 0.0) else self.R_IC
+        if moved.all():
+            R = _normalize_rotations(self.R @ exp_so3_batch(d[:, 0:3]))
+        elif moved.any():
+            R[moved] = _normalize_rotations(self.R[moved] @ exp_so3_batch(d[moved, 0:3]))
+        R_IC = (normalize_rotation_near(self.R_IC @ exp_so3_single(gl[0:3])) if np.any(gl[0:3] != 0.0)
+                else self.R_IC)
         return Variables(R, self.p + d[:, 3:6], self.v + d[:, 6:9], self.bg + d[:, 9:12],
                          self.ba + d[:, 12:15], R_IC, self.p_IC + gl[3:6], float(self.td_s + gl[6]),
                          self.P + dP)
@@ -97,6 +106,17 @@ class Variables:
 
     def keyframe_blocks(self, k: int) -> list:
         return [self.R[k], self.p[k], self.v[k], self.bg[k], self.ba[k]]
+
+
+def _normalize_rotations(R: np.ndarray) -> np.ndarray:
+    """Nearest rotations of (K, 3, 3) matrices that are orthonormal to within 1e-8: one Newton step
+    of the polar decomposition, R (I - E / 2) with E = R^T R - I (geometry.so3.normalize_rotation_near,
+    batched; O(|E|^2) from the SVD projection); the SVD projection otherwise."""
+    E = np.matmul(np.transpose(R, (0, 2, 1)), R)
+    E.reshape(-1, 9)[:, 0::4] -= 1.0
+    if float(np.abs(E).max()) < 1e-8 and np.all(np.linalg.det(R) > 0.0):
+        return R - 0.5 * np.matmul(R, E)
+    return normalize_rotation(R)
 
 
 @dataclass
@@ -194,6 +214,13 @@ class System:
 # Assembly
 # --------------------------------------------------------------------------------------------
 
+def _flat(a: np.ndarray) -> np.ndarray:
+    """The flat view of a C-contiguous array, for scatter-adds by flat index (never a copy)."""
+    if not a.flags.c_contiguous:
+        raise ValueError("window solver: expected a C-contiguous array for a flat-index update")
+    return a.reshape(-1)
+
+
 def _add_block(A: np.ndarray, g: np.ndarray, cols: np.ndarray, r: np.ndarray, J: np.ndarray) -> float:
     """Dense factor: A[cols, cols] += J^T J, g[cols] += J^T r; returns |r|^2."""
     A[np.ix_(cols, cols)] += J.T @ J
@@ -214,6 +241,9 @@ class _ReproPlan:
     lm_sum: scipy.sparse.csr_matrix   # (N, n) 0/1: per-landmark sums of per-observation rows
     a_pose: np.ndarray                # (k, 6, 13) flat indices into A of keyframe rows x [pose, globals]
     a_gp: np.ndarray                  # (k, 7, 6) flat indices into A of globals rows x pose
+    b_pose: np.ndarray                # (n, 6, 3) flat indices into Bc of each observation's pose block
+    J_td: np.ndarray                  # (n, 2) the reprojection Jacobian's dt_d column, -S vel (constant)
+    J: np.ndarray = field(repr=False, default=None)   # (n, 2, 17) scratch [J | r], reused by every assembly
 
 
 def _repro_plan(obs: Observations, idx: np.ndarray, K: int, N: int) -> _ReproPlan:
@@ -226,13 +256,18 @@ def _repro_plan(obs: Observations, idx: np.ndarray, K: int, N: int) -> _ReproPla
     lm = sub.lm
     bounds = np.searchsorted(kf, np.arange(K + 1))
     kfs = np.flatnonzero(np.diff(bounds) > 0)
-    lm_sum = scipy.sparse.csr_matrix((np.ones(lm.size), (lm, np.arange(lm.size))), shape=(N, lm.size))
+    by_lm = np.argsort(lm, kind="stable")                        # row n: its observations in order
+    lm_sum = scipy.sparse.csr_matrix((np.ones(lm.size), by_lm, np.r_[0, np.cumsum(np.bincount(lm, minlength=N))]),
+                                     shape=(N, lm.size))
     S_dim, o = KF_DIM * K + G_DIM, KF_DIM * K
     rows = KF_DIM * kfs[:, None] + np.arange(6)[None, :]                           # (k, 6)
     cols = np.concatenate([rows, np.broadcast_to(o + np.arange(G_DIM), (kfs.size, G_DIM))], axis=1)
     a_pose = rows[:, :, None] * S_dim + cols[:, None, :]
     a_gp = (o + np.arange(G_DIM))[None, :, None] * S_dim + rows[:, None, :]
-    return _ReproPlan(idx, sub, bounds, kfs, lm_sum, a_pose, a_gp)
+    b_pose = ((6 * sub.kf[:, None, None] + np.arange(6)[None, :, None]) * N + lm[:, None, None]) * 3 \
+        + np.arange(3)[None, None, :]
+    J_td = -(sub.S[:, :, 0] * sub.vel[:, 0:1] + sub.S[:, :, 1] * sub.vel[:, 1:2])
+    return _ReproPlan(idx, sub, bounds, kfs, lm_sum, a_pose, a_gp, b_pose, J_td, np.empty((lm.size, 2, 17)))
 
 
 def _reprojection(x: Variables, fac: Factors, plan: _ReproPlan, sysm: System, trial: bool) -> None:
@@ -244,10 +279,10 @@ def _reprojection(x: Variables, fac: Factors, plan: _ReproPlan, sysm: System, tr
     n = plan.idx.size
     if n == 0:
         return
-    J = np.empty((n, 2, 17))                                       # [J (16) | r]: one GEMM gives J^T J and J^T r
+    J = plan.J                                                     # [J (16) | r]: one GEMM gives J^T J and J^T r
     ob = plan.obs
     r, depth, _ = reprojection_sorted(x.P[ob.lm], x.R, x.p, plan.bounds, x.R_IC, x.p_IC, ob.xy, ob.vel,
-                                      x.td_s - ob.td_used, ob.S, out=J)
+                                      x.td_s - ob.td_used, ob.S, out=J, J_td=plan.J_td)
     if trial and np.any(depth <= fac.min_depth_m):              # a step moved a point behind a camera
         sysm.valid = False
         return
@@ -256,54 +291,76 @@ def _reprojection(x: Variables, fac: Factors, plan: _ReproPlan, sysm: System, tr
     sysm.cost += float(np.sum(huber_cost(s, fac.huber_k)))
     sysm.weights, sysm.n_obs = w, int(n)
     J[:, :, 16] = r
-    J *= np.sqrt(w)[:, None, None]                                  # IRLS: rows scaled by sqrt(w)
+    down = np.flatnonzero(w < 1.0)
+    if down.size:
+        J[down] *= np.sqrt(w[down])[:, None, None]                  # IRLS: rows scaled by sqrt(w)
     K, N = x.K, x.P.shape[0]
     o = KF_DIM * K
-    # 1. state blocks per keyframe: one (2 m x 17) GEMM each
-    M = np.empty((plan.kfs.size, 17, 17))
+    # 1. state blocks per keyframe: one GEMM each, [J_pose | J_glob]^T [J | r] (13 x 17; the landmark
+    #    columns' rows are not needed here)
+    M = np.empty((plan.kfs.size, 13, 17))
+    bounds = plan.bounds
     for m, k in enumerate(plan.kfs):
-        Jk = J[plan.bounds[k]:plan.bounds[k + 1]].reshape(-1, 17)
-        np.matmul(Jk.T, Jk, out=M[m])
-    Af = sysm.A.reshape(-1)
+        Jk = J[bounds[k]:bounds[k + 1]].reshape(-1, 17)
+        np.matmul(Jk[:, :13].T, Jk, out=M[m])
+    Af = _flat(sysm.A)
     Af[plan.a_pose] += M[:, :6, :13]
     Af[plan.a_gp] += M[:, 6:13, :6]
     sysm.A[o:, o:] += M[:, 6:13, 6:13].sum(axis=0)
     g_pose = sysm.g_s[:o].reshape(K, KF_DIM)
     g_pose[plan.kfs, :6] += M[:, :6, 16]
     sysm.g_s[o:] += M[:, 6:13, 16].sum(axis=0)
-    # 2. state-landmark blocks and landmark blocks from J^T J_P per observation
-    JP = J[:, :, 13:16]
-    Bp = np.zeros((K, N, 6, 3))
-    Bp[ob.kf, ob.lm] = np.einsum("nai,naj->nij", J[:, :, :6], JP, optimize=True)   # unique pairs
-    sysm.Bc[:6 * K] = np.transpose(Bp, (0, 2, 1, 3)).reshape(6 * K, N, 3)
-    packed = np.einsum("nai,naj->nij", J[:, :, 6:17], JP, optimize=True).reshape(n, 33)   # globals, C, g_l
-    tot = plan.lm_sum @ packed                                      # (N, 33), deterministic CSR order
+    # 2. state-landmark blocks and landmark blocks from [J | r]^T J_P per observation (n, 17, 3)
+    prod = np.matmul(np.transpose(J, (0, 2, 1)), J[:, :, 13:16])
+    _flat(sysm.Bc)[plan.b_pose] = prod[:, :6, :]             # pose rows: one block per (keyframe, landmark)
+    tot = plan.lm_sum @ prod.reshape(n, 51)[:, 18:]                # (N, 33) globals, C, g_l; deterministic CSR order
     sysm.Bc[6 * K:, :, :] += np.transpose(tot[:, :21].reshape(N, G_DIM, 3), (1, 0, 2))
     sysm.C += tot[:, 21:30].reshape(N, 3, 3)
     sysm.g_l += tot[:, 30:33]
 
 
+def _flat_block_index(S: int, starts: np.ndarray, size: int) -> np.ndarray:
+    """(m, size, size) flat indices into an (S, S) matrix of the diagonal blocks at `starts`."""
+    a = np.asarray(starts, np.int64)[:, None] + np.arange(size)[None, :]
+    return a[:, :, None] * S + a[:, None, :]
+
+
 def _pose_priors(ks: list, x: Variables, fac: Factors, sysm: System) -> None:
-    """PosePrior factors of keyframes `ks`, evaluated in one batch (window_factors.PosePrior)."""
+    """PosePrior factors of keyframes `ks`, evaluated in one batch (window_factors.PosePrior);
+    J^T J, J^T r and |r|^2 from one batched product of [J | r]."""
     if not ks:
         return
     key = ("pose_priors", tuple(ks))
     if key not in fac._cache:                                      # stacked once per solve
         pr = [fac.pose_priors[k] for k in ks]
+        ki = np.asarray(ks, np.int64)
         fac._cache[key] = (np.transpose(np.stack([q.R_0 for q in pr]), (0, 2, 1)), np.stack([q.p_0 for q in pr]),
-                           np.stack([q.L for q in pr]), np.asarray(ks), KF_DIM * np.asarray(ks))
-    R0T, p0, L, ki, cs = fac._cache[key]
-    dr = log_so3(R0T @ x.R[ki])
+                           np.stack([q.L for q in pr]), ki, _flat_block_index(sysm.S, KF_DIM * ki, 6),
+                           KF_DIM * ki[:, None] + np.arange(6)[None, :])
+    R0T, p0, L, ki, a_flat, g_idx = fac._cache[key]
+    dr = log_so3_batch(R0T @ x.R[ki])
     d = np.concatenate([dr, x.p[ki] - p0], axis=1)
-    r = np.einsum("mij,mj->mi", L, d)
-    J = L.copy()
-    J[:, :, 0:3] = L[:, :, 0:3] @ jr_inv(dr)
-    JT = np.transpose(J, (0, 2, 1))
-    H, g = JT @ J, np.einsum("mij,mj->mi", JT, r)
-    sysm.cost += float(np.sum(r * r))
-    a6 = cs[:, None] + np.arange(6)[None, :]                       # distinct keyframes: no duplicates
-    sysm.A[a6[:, :, None], a6[:, None, :]] += H
-    sysm.g_s[a6] += g
+    W = np.empty((ki.size, 6, 7))                                  # [J | r]
+    W[:, :, 6] = np.matmul(L, d[:, :, None])[:, :, 0]
+    W[:, :, 0:3] = L[:, :, 0:3] @ jr_inv_batch(dr)
+    W[:, :, 3:6] = L[:, :, 3:6]
+    M = np.matmul(np.transpose(W, (0, 2, 1)), W)                   # (m, 7, 7)
+    sysm.cost += float(np.sum(M[:, 6, 6]))
+    _flat(sysm.A)[a_flat] += M[:, :6, :6]                     # distinct keyframes: no duplicates
+    sysm.g_s[g_idx] += M[:, :6, 6]
+
+
+def _linear_prior(pr: LinearPrior, blocks: list, cols: np.ndarray, sysm: System) -> None:
+    """A LinearPrior (globals or marginalisation prior) on the state entries `cols`: J^T J, J^T r
+    and |r|^2 from one GEMM of [J | r]."""
+    r, J = pr.evaluate(blocks)
+    m, d = J.shape
+    W = np.empty((m, d + 1))
+    W[:, :d], W[:, d] = J, r
+    M = W.T @ W
+    _flat(sysm.A)[cols[:, None] * sysm.S + cols[None, :]] += M[:d, :d]
+    sysm.g_s[cols] += M[:d, d]
+    sysm.cost += float(M[d, d])
 
 
 def _priors(x: Variables, fac: Factors, sel: Selection, sysm: System) -> None:
@@ -316,32 +373,50 @@ def _priors(x: Variables, fac: Factors, sel: Selection, sysm: System) -> None:
         if fac.vb_priors[k] is not None:
             r, J = fac.vb_priors[k].evaluate([x.v[k], x.bg[k], x.ba[k]])
             sysm.cost += _add_block(sysm.A, sysm.g_s, np.arange(c + 6, c + 15), r, J)
-    lms = np.arange(x.P.shape[0]) if sel.lm_priors is None else sel.lm_priors
-    if lms.size:
-        key = ("lm_priors", None if sel.lm_priors is None else lms.tobytes())
+    _landmark_priors(x, fac, sel, sysm)
+    o = KF_DIM * K
+    g_cols, m_cols = _PRIOR_COLS.get(o) or _PRIOR_COLS.setdefault(
+        o, (np.arange(o, o + G_DIM), np.r_[np.arange(KF_DIM), np.arange(o, o + G_DIM)]))
+    if sel.globals_prior and fac.globals_prior is not None:
+        _linear_prior(fac.globals_prior, x.globals_blocks(), g_cols, sysm)
+    if sel.marginal and fac.marginal is not None:
+        _linear_prior(fac.marginal, x.keyframe_blocks(0) + x.globals_blocks(), m_cols, sysm)
+
+
+_PRIOR_COLS: dict = {}                # 15 K -> (globals columns, [keyframe 0, globals] columns)
+
+
+def _landmark_priors(x: Variables, fac: Factors, sel: Selection, sysm: System) -> None:
+    """Front-end landmark priors r = L_P (P - P0) (all landmarks, or sel.lm_priors)."""
+    if sel.lm_priors is None:
+        if not x.P.shape[0]:
+            return
+        key = ("lm_priors", None)
         if key not in fac._cache:                                  # L_P^T L_P: constant during a solve
+            fac._cache[key] = (np.einsum("nki,nkj->nij", fac.L_P, fac.L_P),
+                               np.ascontiguousarray(np.transpose(fac.L_P, (0, 2, 1))))
+        H, LT = fac._cache[key]
+        rP = np.matmul(fac.L_P, (x.P - fac.P0)[:, :, None])
+        sysm.cost += float(np.sum(rP * rP))
+        sysm.C += H
+        sysm.g_l += np.matmul(LT, rP)[:, :, 0]
+        return
+    lms = sel.lm_priors
+    if lms.size:
+        key = ("lm_priors", lms.tobytes())
+        if key not in fac._cache:
             fac._cache[key] = np.einsum("nki,nkj->nij", fac.L_P[lms], fac.L_P[lms])
         rP = np.einsum("nij,nj->ni", fac.L_P[lms], x.P[lms] - fac.P0[lms])
         sysm.cost += float(np.sum(rP * rP))
-        if sel.lm_priors is None:
-            sysm.C += fac._cache[key]
-            sysm.g_l += np.einsum("nki,nk->ni", fac.L_P, rP)
-        else:
-            sysm.C[lms] += fac._cache[key]
-            sysm.g_l[lms] += np.einsum("nki,nk->ni", fac.L_P[lms], rP)
-    o = KF_DIM * K
-    gcols = np.arange(o, o + G_DIM)
-    if sel.globals_prior and fac.globals_prior is not None:
-        r, J = fac.globals_prior.evaluate(x.globals_blocks())
-        sysm.cost += _add_block(sysm.A, sysm.g_s, gcols, r, J)
-    if sel.marginal and fac.marginal is not None:
-        r, J = fac.marginal.evaluate(x.keyframe_blocks(0) + x.globals_blocks())
-        sysm.cost += _add_block(sysm.A, sysm.g_s, np.r_[np.arange(KF_DIM), gcols], r, J)
+        sysm.C[lms] += fac._cache[key]
+        sysm.g_l[lms] += np.einsum("nki,nk->ni", fac.L_P[lms], rP)
 
 
 def _imu(x: Variables, fac: Factors, sel: Selection, sysm: System) -> None:
     """IMU preintegration factors between consecutive keyframes (W1's Preintegration, evaluated
-    for all edges at once by window_factors.imu_edges_linearize)."""
+    for all edges at once by window_factors.imu_edges_jacobian); the whitened [J | r] of every
+    edge gives J^T J, J^T r and |r|^2 in one batched product, scattered into A in two passes
+    (edges of even and odd index: the blocks of one pass do not overlap)."""
     E, js = fac.imu_batch()
     if E is None:
         return
@@ -351,17 +426,24 @@ def _imu(x: Variables, fac: Factors, sel: Selection, sysm: System) -> None:
             return
         E, js = E.subset(keep), js[keep]
     i = js - 1
-    r, Ji, Jj = imu_edges_linearize(E, x.R[i], x.p[i], x.v[i], x.bg[i], x.ba[i],
-                                    x.R[js], x.p[js], x.v[js], x.bg[js], x.ba[js], fac.g_G)
-    rw = np.matmul(E.L, r[:, :, None])[:, :, 0]
-    J = np.matmul(E.L, np.concatenate([Ji, Jj], axis=2))              # (E, 15, 30)
-    JT = np.transpose(J, (0, 2, 1))
-    H, g = JT @ J, np.matmul(JT, rw[:, :, None])[:, :, 0]
-    sysm.cost += float(np.sum(rw * rw))
-    for m, j in enumerate(js):
-        c = KF_DIM * (int(j) - 1)
-        sysm.A[c:c + 30, c:c + 30] += H[m]
-        sysm.g_s[c:c + 30] += g[m]
+    a, b = (slice(int(i[0]), int(js[-1])), slice(int(js[0]), int(js[-1]) + 1)) \
+        if js[-1] - js[0] == js.size - 1 else (i, js)               # consecutive edges: views, no gathers
+    Jr = np.empty((js.size, 15, 31))
+    r, _ = imu_edges_jacobian(E, x.R[a], x.p[a], x.v[a], x.bg[a], x.ba[a],
+                              x.R[b], x.p[b], x.v[b], x.bg[b], x.ba[b], fac.g_G, out=Jr)
+    Jr[:, :, 30] = r
+    W = np.matmul(E.L, Jr)                                          # whitened [J | r] (E, 15, 31)
+    M = np.matmul(np.transpose(W, (0, 2, 1)), W)                    # (E, 31, 31)
+    sysm.cost += float(np.sum(M[:, 30, 30]))
+    key = ("imu_index", js.tobytes(), sysm.S)
+    if key not in fac._cache:
+        c = KF_DIM * i
+        fac._cache[key] = [(m, _flat_block_index(sysm.S, c[m], 30), c[m][:, None] + np.arange(30)[None, :])
+                           for m in (np.flatnonzero(js % 2 == 0), np.flatnonzero(js % 2 == 1)) if m.size]
+    Af = _flat(sysm.A)
+    for m, a_flat, g_idx in fac._cache[key]:
+        Af[a_flat] += M[m, :30, :30]
+        sysm.g_s[g_idx] += M[m, :30, 30]
 
 
 def assemble(x: Variables, obs: Observations, fac: Factors, sel: Selection | None = None,
@@ -394,7 +476,8 @@ def assemble(x: Variables, obs: Observations, fac: Factors, sel: Selection | Non
 
 def _damped(sysm: System, lam: float):
     dA = np.maximum(np.diagonal(sysm.A), _DIAG_MIN)
-    A = sysm.A + lam * np.diag(dA)
+    A = sysm.A.copy()
+    _flat(A)[::A.shape[0] + 1] += lam * dA
     C = sysm.C.copy()
     dC = np.maximum(np.diagonal(sysm.C, axis1=1, axis2=2), _DIAG_MIN)
     C[:, [0, 1, 2], [0, 1, 2]] += lam * dC
@@ -414,35 +497,58 @@ def _b_rows_cached(S: int) -> np.ndarray:
     return r
 
 
+def _b_rows_flat(S: int) -> np.ndarray:
+    """Flat indices into an (S, S) matrix of the (rows x rows) block, rows = _b_rows(S)."""
+    r = _B_FLAT.get(S)
+    if r is None:
+        rows = _b_rows_cached(S)
+        r = _B_FLAT[S] = rows[:, None] * S + rows[None, :]
+    return r
+
+
 _B_ROWS: dict = {}
+_B_FLAT: dict = {}
 
 
-def _reduced(A, C, Bc, g_s, g_l):
-    """Schur complement over the landmarks: (A - B C^-1 B^T, g_s - B C^-1 g_l, C^-1), computed
-    on the rows of B that can be non-zero (the compact Bc, (R, N, 3))."""
+def _b_times_cinv(Bc: np.ndarray, Ci: np.ndarray) -> np.ndarray:
+    """B C^-1 on the compact rows: (R, N, 3), contiguous (written through a transposed view)."""
+    out = np.empty_like(Bc)
+    np.matmul(np.transpose(Bc, (1, 0, 2)), Ci, out=np.transpose(out, (1, 0, 2)))
+    return out
+
+
+def _reduced(A, C, Bc, g_s, g_l, with_g: bool = True):
+    """Schur complement over the landmarks: (A - B C^-1 B^T, g_s - B C^-1 g_l (None without
+    `with_g`), C^-1, B C^-1 (R, N, 3)), computed on the rows of B that can be non-zero (the compact
+    Bc, (R, N, 3))."""
     R, N = Bc.shape[0], Bc.shape[1]
+    S = A.shape[0]
     Ci = inv3_batch(C) if N else C
-    rows = _b_rows_cached(A.shape[0])
-    BCi = np.transpose(np.matmul(np.transpose(Bc, (1, 0, 2)), Ci), (1, 0, 2))   # B C^-1
+    BCi = _b_times_cinv(Bc, Ci)                                   # B C^-1
     Bf, BCf = Bc.reshape(R, 3 * N), BCi.reshape(R, 3 * N)
     Ar = A.copy()
-    Ar[np.ix_(rows, rows)] -= BCf @ Bf.T
-    gr = g_s.copy()
-    gr[rows] -= BCf @ g_l.reshape(-1)
-    return Ar, gr, Ci
+    _flat(Ar)[_b_rows_flat(S)] -= BCf @ Bf.T
+    gr = None
+    if with_g:
+        gr = g_s.copy()
+        gr[_b_rows_cached(S)] -= BCf @ g_l.reshape(-1)
+    return Ar, gr, Ci, BCi
 
 
 def _cho_solve_pd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """M^-1 b for a symmetric positive definite M by Cholesky (raises LinAlgError otherwise).
+    """M^-1 b for a symmetric positive definite M by Cholesky (LAPACK potrf + potrs; raises
+    LinAlgError otherwise). M is overwritten.
 
     Note: these matrices are small (<= 15 K + 7); with OpenBLAS's default threads on a loaded
     2-core machine every BLAS/LAPACK call here became 10-100x slower (threads spin-waiting);
     run with OPENBLAS_NUM_THREADS=1 (benchmarks/bench_window.py does)."""
-    try:
-        cf = scipy.linalg.cho_factor(M, lower=True, check_finite=False)
-    except scipy.linalg.LinAlgError as exc:
-        raise np.linalg.LinAlgError(str(exc)) from exc
-    return scipy.linalg.cho_solve(cf, b, check_finite=False)
+    L, info = scipy.linalg.lapack.dpotrf(M, lower=1, clean=0, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"matrix not positive definite (potrf info {info})")
+    x, info = scipy.linalg.lapack.dpotrs(L, b, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"Cholesky solve failed (potrs info {info})")
+    return x
 
 
 def _cho_inverse_pd(M: np.ndarray) -> np.ndarray:
@@ -454,22 +560,27 @@ def _cho_inverse_pd(M: np.ndarray) -> np.ndarray:
     Mi, info = scipy.linalg.lapack.dpotri(L, lower=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"matrix inverse failed (potri info {info})")
-    low = np.tril(Mi)
-    return low + np.tril(Mi, -1).T
+    out = np.tril(Mi)
+    out += np.triu(Mi.T, 1)
+    return out                                                     # exactly symmetric
 
 
 def solve_step(sysm: System, active: np.ndarray, lam: float):
     """LM step (dx_s (S,), dP (N, 3), predicted decrease) or None when the reduced system is not
     positive definite. `active` (S,) bool: variables that move."""
     A, C = _damped(sysm, lam)
-    Ar, gr, Ci = _reduced(A, C, sysm.Bc, sysm.g_s, sysm.g_l)
+    Ar, gr, Ci, _ = _reduced(A, C, sysm.Bc, sysm.g_s, sysm.g_l)
     if not (np.all(np.isfinite(Ar)) and np.all(np.isfinite(Ci))):
         return None                                                # a singular landmark block
-    act = np.flatnonzero(active)
     dxs = np.zeros(sysm.S)
-    if act.size:
+    all_active = bool(active.all())
+    act = None if all_active else np.flatnonzero(active)
+    if all_active or act.size:
         try:
-            dxs[act] = -_cho_solve_pd(Ar[np.ix_(act, act)], gr[act])
+            if all_active:
+                dxs = -_cho_solve_pd(Ar, gr)
+            else:
+                dxs[act] = -_cho_solve_pd(Ar[np.ix_(act, act)], gr[act])
         except np.linalg.LinAlgError:
             return None
         if not np.all(np.isfinite(dxs)):
@@ -477,9 +588,10 @@ def solve_step(sysm: System, active: np.ndarray, lam: float):
     rows = _b_rows_cached(sysm.S)
     Bf = sysm.Bc.reshape(rows.size, -1)
     rhs = sysm.g_l + (dxs[rows] @ Bf).reshape(-1, 3)
-    dP = -np.einsum("nij,nj->ni", Ci, rhs)
+    dP = -np.matmul(Ci, rhs[:, :, None])[:, :, 0]
     # predicted decrease of the undamped quadratic model: -(2 g^T dx + dx^T H dx)
-    quad = dxs @ sysm.A @ dxs + 2.0 * dxs[rows] @ (Bf @ dP.reshape(-1)) + np.einsum("ni,nij,nj->", dP, sysm.C, dP)
+    CdP = np.matmul(sysm.C, dP[:, :, None])[:, :, 0]
+    quad = dxs @ sysm.A @ dxs + 2.0 * dxs[rows] @ (Bf @ dP.reshape(-1)) + float(np.sum(dP * CdP))
     pred = -(2.0 * (sysm.g_s @ dxs + np.sum(sysm.g_l * dP)) + quad)
     return dxs, dP, float(pred)
 
@@ -499,21 +611,28 @@ def dense_normal_equations(sysm: System) -> tuple[np.ndarray, np.ndarray]:
 def covariances(sysm: System, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Marginal covariances from the undamped information: states (S, S) (zero rows for fixed
     variables) and landmarks (N, 3, 3) = C^-1 + C^-1 B^T Sigma_s B C^-1."""
-    Ar, _, Ci = _reduced(sysm.A, sysm.C, sysm.Bc, sysm.g_s, sysm.g_l)
-    act = np.flatnonzero(active)
+    Ar, _, Ci, BCi = _reduced(sysm.A, sysm.C, sysm.Bc, sysm.g_s, sysm.g_l, with_g=False)
     cov_s = np.zeros((sysm.S, sysm.S))
-    if act.size:
-        M = Ar[np.ix_(act, act)]
+    if active.all():
         try:
-            cov_s[np.ix_(act, act)] = _cho_inverse_pd(M)
+            cov_s = _cho_inverse_pd(Ar)
         except np.linalg.LinAlgError:
-            cov_s[np.ix_(act, act)] = np.linalg.pinv(M)
+            cov_s = np.linalg.pinv(Ar)
+            cov_s = 0.5 * (cov_s + cov_s.T)
+    else:
+        act = np.flatnonzero(active)
+        if act.size:
+            M = Ar[np.ix_(act, act)]
+            try:
+                cov_s[np.ix_(act, act)] = _cho_inverse_pd(M)
+            except np.linalg.LinAlgError:
+                Mi = np.linalg.pinv(M)
+                cov_s[np.ix_(act, act)] = 0.5 * (Mi + Mi.T)
     rows = _b_rows_cached(sysm.S)
-    N = sysm.C.shape[0]
-    BCi = np.transpose(np.matmul(np.transpose(sysm.Bc, (1, 0, 2)), Ci), (1, 0, 2))   # (R, N, 3)
-    T = (cov_s[np.ix_(rows, rows)] @ BCi.reshape(rows.size, 3 * N)).reshape(rows.size, N, 3)
-    cov_P = Ci + np.matmul(np.transpose(BCi, (1, 2, 0)), np.transpose(T, (1, 0, 2)))
-    return 0.5 * (cov_s + cov_s.T), 0.5 * (cov_P + np.transpose(cov_P, (0, 2, 1)))
+    R, N = rows.size, sysm.C.shape[0]
+    T = (cov_s.reshape(-1)[_b_rows_flat(sysm.S)] @ BCi.reshape(R, 3 * N)).reshape(R, N, 3)
+    cov_P = Ci + np.einsum("rni,rnj->nij", BCi, T, optimize=True)     # C^-1 B^T Sigma B C^-1, diagonal blocks
+    return cov_s, 0.5 * (cov_P + np.transpose(cov_P, (0, 2, 1)))
 
 
 # --------------------------------------------------------------------------------------------
