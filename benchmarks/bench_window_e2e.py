@@ -23,6 +23,18 @@ Modes (all LIVO; the estimator driven directly, records in stamp order):
                 window's (ablation)
     win_nolm    as win, but the window's landmarks are not written back (ablation)
 
+Landmark error decomposition (landmarks.decomposition, printed as a second table; see
+error_decomposition): each landmark's error = the filter's pose error at its reference frame + the
+structure (depth) error along its ray with the true pose of that frame, at placement (anchor frame)
+and in the snapshots (last-seen frame), split into LiDAR-placed and triangulated, with depth
+discontinuities flagged (true range changes > 10 cm within 1 px) and the LiDAR depth error binned by
+the surface's range slope per pixel; "shadow" compares every window estimate of a landmark with
+the front end's position at the same moment (binned by posterior/prior variance ratio, window
+observations, outlying observations and largest reprojection error). --plane-probe-px R also places
+each new LiDAR landmark on a plane fitted to the LiDAR points within R px of its feature (a
+diagnostic of the z-buffer's cell quantisation). --seeds S.. runs other simulation seeds (simulated
+into --cache once).
+
 Options: --set section.key=value overrides any config parameter (repeatable, e.g.
 --set window.lidar_pose_cov_scale=10 --set filter.estimate_extrinsic=false); --threads sets the
 Taichi CPU threads (default 1: accuracy does not depend on it, and the machine is shared).
@@ -75,10 +87,14 @@ MODES = {
 FAULTS = "time_offset:0.02"
 
 
-def recording(name: str, cache: Path) -> Path:
+def recording(name: str, cache: Path, seed: int | None = None) -> Path:
+    """The case's cached recording; another seed than the case's: <scenario>_s<seed>_<s>_td20.mcap."""
     from r2live_ti.sim import simulate
 
-    c = CASES[name]
+    c = dict(CASES[name])
+    if seed is not None and seed != c["seed"]:
+        c["seed"] = seed
+        c["file"] = f"{c['scenario']}_s{seed}_{c['duration_s']:g}_td20.mcap"
     path = cache / c["file"]
     if not path.exists():
         cache.mkdir(parents=True, exist_ok=True)
@@ -99,11 +115,96 @@ class _Recorder:
         self.image_t: list[float] = []          # frame index -> exposure time (s from t0)
         self.snaps: list[tuple] = []            # (P_G (N, 3), last_seen_frame (N,))
         self._next_snap = snap_s
+        self.cam_R: list[np.ndarray] = []       # frame index -> the filter's camera pose after the update
+        self.cam_p: list[np.ndarray] = []
+        self.anchor: dict[int, tuple] = {}      # landmark id -> (frame placed, triangulated?, P_G then)
+        self.shadow: list[tuple] = []           # (landmark id, solve) pairs of every window result
+        self.frame_mismatch = 0
+        self.plane_probe_px = 0.0               # > 0: also place new LiDAR landmarks by a local plane fit
+        self.plane: dict[int, np.ndarray] = {}  # landmark id -> that plane-fit placement (G)
+
+    def _on_image(self) -> None:
+        """Camera pose of this frame; landmarks positioned for the first time (their anchor frame)."""
+        from r2live_ti.estimator.vio import camera_pose
+
+        fi = len(self.image_t) - 1
+        R, p = camera_pose(self.est.state)
+        self.cam_R.append(np.array(R))
+        self.cam_p.append(np.array(p))
+        cam = getattr(self.est, "_camera", None)
+        if cam is None:
+            return
+        lmm = cam.vio.landmarks
+        self.frame_mismatch += int(getattr(lmm, "_frame_index", fi) != fi)
+        new_lidar = []
+        for i, lm in lmm.landmarks.items():
+            if lm.P_G is not None and i not in self.anchor and lm.status in ("triangulated", "depth_prior"):
+                self.anchor[i] = (fi, lm.status == "triangulated", np.array(lm.P_G, np.float64))
+                if lm.status == "depth_prior":
+                    new_lidar.append(i)
+        if self.plane_probe_px > 0 and new_lidar:
+            self._plane_fit(cam, new_lidar)
+
+    def _plane_fit(self, cam, ids: list) -> None:
+        """Diagnostic alternative to the z-buffer depth (8 px cells, near-band mean): the LiDAR points
+        (the lookup's last scans) projecting within plane_probe_px of the feature and within the near
+        band of the nearest of them, a least-squares plane through them, the ray cut with it."""
+        dl = getattr(cam, "depth", None)
+        pose = getattr(dl, "_pose", None)
+        if dl is None or pose is None or not dl._scans:
+            return
+        R, p = pose
+        pts = np.concatenate(dl._scans)
+        pc = (pts - p) @ R
+        pc = pc[pc[:, 2] > 0.05]
+        px = cam.vio.camera.project(pc)
+        ok = np.isfinite(px).all(axis=1)
+        pc, px = pc[ok], px[ok]
+        lms = cam.vio.landmarks.landmarks
+        r = self.plane_probe_px
+        for i in ids:
+            P_C = (np.asarray(lms[i].P_G) - p) @ R
+            q = cam.vio.camera.project(P_C[None])[0]
+            m = np.flatnonzero((np.abs(px - q) <= r).all(axis=1))
+            if m.size < 6:
+                continue
+            z = pc[m, 2]
+            z0 = z.min()
+            sel = pc[m[z <= z0 + max(dl.near_band_m, dl.near_band_rel * z0)]]
+            if sel.shape[0] < 6:
+                continue
+            c = sel.mean(axis=0)
+            _, sv, Vt = np.linalg.svd(sel - c, full_matrices=False)
+            n = Vt[2]
+            u = P_C / np.linalg.norm(P_C)
+            if sv[1] < 1e-3 * max(sv[0], 1e-12) or abs(n @ u) < 0.1:
+                continue
+            t = float(n @ c) / float(n @ u)
+            if 0.1 < t < 200.0:
+                self.plane[i] = R @ (t * u) + p
+
+    def on_window(self, res, manager) -> None:
+        """Shadow record of a window result (before it is applied): per landmark its window estimate,
+        the front end's position, posterior/prior variance ratio, window observations, newest keyframe."""
+        if res.lm_var_ratio is None:
+            return
+        ref = int(res.frame_indices[-1]) if res.frame_indices else -1
+        x = res.keyframes[-1]
+        wR = np.asarray(x.R_GI) @ np.asarray(res.R_IC)              # the window's own camera pose at ref
+        wp = np.asarray(x.R_GI) @ np.asarray(res.p_IC) + np.asarray(x.p_GI)
+        for k, i in enumerate(np.asarray(res.ids, np.int64).tolist()):
+            lm = manager.landmarks.get(i)
+            if lm is None or lm.P_G is None or lm.status not in ("triangulated", "depth_prior"):
+                continue
+            self.shadow.append((np.array(res.P_G[k], np.float64), np.array(lm.P_G, np.float64),
+                                float(res.lm_var_ratio[k]), int(res.lm_n_obs[k]), lm.status == "triangulated", ref,
+                                wR, wp, int(res.lm_n_outliers[k]), float(res.lm_max_px[k])))
 
     def __call__(self, ev) -> None:
         name = type(ev).__name__
         if name == "ImageProcessed":
             self.image_t.append(float(ev.stamp_s))
+            self._on_image()
             return
         if name != "FrameProcessed":
             return
@@ -130,6 +231,73 @@ class _Recorder:
                                    np.array([lm.status == "triangulated" for lm in lms]),
                                    np.array([lm.n_keyframe_obs for lm in lms]),
                                    np.array([lm.parallax_deg for lm in lms], float)))
+
+
+def plane_depth_patch(radius_px: float):
+    """Diagnostic (--depth-plane-px): a LidarDepthLookup.__call__ that cuts the ray with a plane
+    fitted to the LiDAR points projecting within radius_px of the ray's pixel and within the near
+    band of the nearest of them (>= 6 points, not degenerate), instead of the 8 px cell's mean depth;
+    falls back to the original lookup elsewhere. Returns (install, restore)."""
+    from r2live_ti.estimator import vio
+
+    orig = vio.LidarDepthLookup.__call__
+
+    def projected(self):
+        key = id(self._pose)
+        if getattr(self, "_plane_key", None) != key:
+            R, p = self._pose
+            pts = np.concatenate(self._scans) if self._scans else np.zeros((0, 3))
+            pc = (pts - p) @ R
+            pc = pc[pc[:, 2] > 0.05]
+            px = self.camera.project(pc) if pc.shape[0] else np.zeros((0, 2))
+            ok = np.isfinite(px).all(axis=1)
+            self._plane_key, self._plane_pts = key, (pc[ok], px[ok])
+        return self._plane_pts
+
+    def plane(self, ray_origin_G, ray_dir_G):
+        u_C = vio._ray_in_camera(self._pose, ray_origin_G, ray_dir_G)
+        if u_C is not None and self._scans:
+            pc, px = projected(self)
+            q = self.camera.project(u_C[None] / u_C[2])[0]
+            m = np.flatnonzero((np.abs(px - q) <= radius_px).all(axis=1))
+            if m.size >= 6:
+                z = pc[m, 2]
+                z0 = z.min()
+                sel = pc[m[z <= z0 + max(self.near_band_m, self.near_band_rel * z0)]]
+                if sel.shape[0] >= 6:
+                    c = sel.mean(axis=0)
+                    _, sv, Vt = np.linalg.svd(sel - c, full_matrices=False)
+                    n, u = Vt[2], u_C / np.linalg.norm(u_C)
+                    if sv[1] > 1e-3 * max(sv[0], 1e-12) and abs(n @ u) > 0.1:
+                        t = float(n @ c) / float(n @ u)
+                        if 0.05 < t < 200.0:
+                            return t
+        return None
+
+    def call(self, ray_origin_G, ray_dir_G):
+        t = plane(self, ray_origin_G, ray_dir_G)
+        return orig(self, ray_origin_G, ray_dir_G) if t is None else t
+
+    orig_rays = getattr(vio.LidarDepthLookup, "lookup_rays", None)      # the batched lookup, where it exists
+
+    def rays(self, ray_origin_G, ray_dirs_G):
+        d = np.array(orig_rays(self, ray_origin_G, ray_dirs_G), np.float64)
+        for j, u in enumerate(np.asarray(ray_dirs_G, np.float64).reshape(-1, 3)):
+            t = plane(self, ray_origin_G, u)
+            if t is not None:
+                d[j] = t
+        return d
+
+    def install():
+        vio.LidarDepthLookup.__call__ = call
+        if orig_rays is not None:
+            vio.LidarDepthLookup.lookup_rays = rays
+
+    def restore():
+        vio.LidarDepthLookup.__call__ = orig
+        if orig_rays is not None:
+            vio.LidarDepthLookup.lookup_rays = orig_rays
+    return install, restore
 
 
 def _stats(v) -> dict:
@@ -194,6 +362,144 @@ def landmark_errors(rec: _Recorder, align: dict, t0_ns: int, gt, T_IC, world) ->
     return out
 
 
+def _true_cameras(rec: _Recorder, t0_ns: int, gt, T_IC, fi: np.ndarray):
+    """True camera rotations (N, 3, 3) and centres (N, 3) at image frames fi (N,)."""
+    img_ns = t0_ns + np.round(np.array(rec.image_t) * 1e9).astype(np.int64)
+    R_GI, p_GI = _gt_interp(gt[0], gt[1], gt[2], img_ns[fi])
+    return R_GI @ T_IC[:3, :3], np.einsum("nij,j->ni", R_GI, T_IC[:3, 3]) + p_GI
+
+
+def error_decomposition(rec: _Recorder, align: dict, t0_ns: int, gt, T_IC, world, f_px: float,
+                        pixel_noise_px: float) -> dict:
+    """Landmark error = pose part + structure part (eval.landmarks.decompose_errors), split into
+    LiDAR-placed and triangulated:
+    placement  each landmark when first positioned, referenced to its anchor frame (the keyframe it
+               was placed at): total = SE(3)-aligned position vs the true surface on its ray,
+               pose = what the filter's pose error at the anchor contributes, structure = the depth
+               error along the ray with the true anchor pose (LiDAR depth, or triangulation);
+               discontinuity = the true range changes > 10 cm within 1 px of the ray;
+               lateral_px_noise = pixel_noise_px / f x range, the across-ray error the metric does not see
+    current    the snapshots (as landmark_errors), referenced to the frame that last saw each landmark
+    shadow     every window estimate of a landmark (pooled over solves) vs the front end's position at
+               the same moment, structure error with the pose of the solve's newest keyframe (the frame the filter
+               uses it from next), binned by posterior/prior variance ratio along the prior's weakest
+               direction and by window observations."""
+    from r2live_ti.eval.landmarks import decompose_errors, reexpress_in_true_frame, transform_points
+    from r2live_ti.sim.raycast import RayCaster
+
+    caster = RayCaster(world)
+    cast = lambda o, d: caster.cast(o, d, 200.0).t_m          # noqa: E731
+    R_a, t_a, s_a = np.array(align["R"]), np.array(align["t"]), float(align["scale"])
+    nimg = len(rec.image_t)
+    cR, cp = np.array(rec.cam_R), np.array(rec.cam_p)
+    out = {"frame_mismatch": rec.frame_mismatch}
+
+    def decomp(P, fi, probe, est_pose=None):
+        Rt, ct = _true_cameras(rec, t0_ns, gt, T_IC, fi)
+        eR, ep = (cR[fi], cp[fi]) if est_pose is None else est_pose
+        S = reexpress_in_true_frame(P, eR, ep, Rt, ct)
+        return decompose_errors(transform_points(R_a, t_a, P, s_a), S, ct, cast,
+                                probe_rad=probe / f_px if probe else 0.0)
+
+    def split(dec, tri, extra=None):
+        res = {}
+        for name, m in (("lidar", ~tri), ("tri", tri)):
+            sm = dec.summary(m)
+            if sm.get("n", 0):
+                sm["lateral_px_noise_median_m"] = float(np.median(pixel_noise_px / f_px * dec.range_m[m & dec.valid]))
+            res[name] = sm
+        return res
+
+    # 1. placement (anchor frame)
+    ids = [i for i, a in rec.anchor.items() if a[0] < nimg]
+    if ids:
+        fi = np.array([rec.anchor[i][0] for i in ids])
+        tri = np.array([rec.anchor[i][1] for i in ids])
+        P = np.array([rec.anchor[i][2] for i in ids])
+        dec = decomp(P, fi, 1.0)
+        out["placement"] = split(dec, tri)
+        # depth error of LiDAR-placed landmarks by the surface's range slope (m per px of the ray):
+        # the z-buffer returns one depth per 8 px cell, so a quantisation error grows with the slope
+        sens = dec.pixel_sens_m
+        by = {}
+        for lo, hi in ((0, 0.002), (0.002, 0.005), (0.005, 0.01), (0.01, 0.02), (0.02, 0.05), (0.05, 0.1), (0.1, np.inf)):
+            m = ~tri & dec.valid & (sens >= lo) & (sens < hi)
+            if m.any():
+                e = dec.depth_err_m[m]
+                by[f"{lo:g}-{hi:g}"] = {"n": int(m.sum()), "abs_median_m": float(np.median(np.abs(e))),
+                                        "abs_p90_m": float(np.percentile(np.abs(e), 90)), "mean_m": float(np.mean(e)),
+                                        "range_median_m": float(np.median(dec.range_m[m]))}
+        out["placement_lidar_by_slope_m_per_px"] = by
+    # 1b. the plane-fit placement of the same LiDAR landmarks (diagnostic, --plane-probe-px)
+    pl = [i for i in rec.plane if i in rec.anchor and rec.anchor[i][0] < nimg]
+    if pl:
+        fi = np.array([rec.anchor[i][0] for i in pl])
+        d_z = decomp(np.array([rec.anchor[i][2] for i in pl]), fi, 1.0)
+        d_p = decomp(np.array([rec.plane[i] for i in pl]), fi, 0.0)
+        cmp = {}
+        for name, m in (("all", np.ones(len(pl), bool)), ("smooth", ~d_z.discontinuity), ("disc", d_z.discontinuity)):
+            m = m & d_z.valid & d_p.valid
+            if m.any():
+                ez, ep = np.abs(d_z.depth_err_m[m]), np.abs(d_p.depth_err_m[m])
+                cmp[name] = {"n": int(m.sum()), "zbuffer_median_m": float(np.median(ez)), "plane_median_m": float(np.median(ep)),
+                             "zbuffer_p90_m": float(np.percentile(ez, 90)), "plane_p90_m": float(np.percentile(ep, 90)),
+                             "zbuffer_mean_m": float(np.mean(d_z.depth_err_m[m])), "plane_mean_m": float(np.mean(d_p.depth_err_m[m]))}
+        cmp["coverage"] = len(pl) / max(1, sum(1 for a in rec.anchor.values() if not a[1]))
+        out["plane_probe"] = cmp
+    # 2. current (snapshots, last-seen frame)
+    if rec.snaps:
+        P = np.concatenate([s[0] for s in rec.snaps])
+        fi = np.concatenate([s[1] for s in rec.snaps])
+        tri = np.concatenate([s[2] for s in rec.snaps])
+        ok = fi < nimg
+        out["current"] = split(decomp(P[ok], fi[ok], 0.0), tri[ok])
+    # 3. shadow (window estimate vs front end)
+    sh = [(None, v) for v in rec.shadow if 0 <= v[5] < nimg]
+    if sh:
+        Pw = np.array([v[0] for _, v in sh])
+        Pf = np.array([v[1] for _, v in sh])
+        ratio = np.array([v[2] for _, v in sh])
+        nobs = np.array([v[3] for _, v in sh])
+        tri = np.array([v[4] for _, v in sh])
+        ref = np.array([v[5] for _, v in sh])
+        dw, df = decomp(Pw, ref, 0.0), decomp(Pf, ref, 0.0)
+        do = decomp(Pw, ref, 0.0, (np.array([v[6] for _, v in sh]), np.array([v[7] for _, v in sh])))
+        shadow = {}
+        for name, m in (("lidar", ~tri), ("tri", tri)):
+            m = m & dw.valid & df.valid & do.valid
+            ew, ef, eo = np.abs(dw.depth_err_m), np.abs(df.depth_err_m), np.abs(do.depth_err_m)
+            tw, tf = np.linalg.norm(dw.total, axis=1), np.linalg.norm(df.total, axis=1)
+
+            def cmp(sel):
+                sel = sel & m
+                if not sel.any():
+                    return {"n": 0}
+                return {"n": int(sel.sum()), "fe_depth_median_m": float(np.median(ef[sel])),
+                        "win_depth_median_m": float(np.median(ew[sel])),
+                        "win_ownpose_depth_median_m": float(np.median(eo[sel])),
+                        "win_ownpose_depth_p90_m": float(np.percentile(eo[sel], 90)),
+                        "frac_win_ownpose_better": float(np.mean(eo[sel] < ef[sel])),
+                        "fe_depth_p90_m": float(np.percentile(ef[sel], 90)),
+                        "win_depth_p90_m": float(np.percentile(ew[sel], 90)),
+                        "fe_aligned_median_m": float(np.median(tf[sel])), "win_aligned_median_m": float(np.median(tw[sel])),
+                        "frac_win_better": float(np.mean(ew[sel] < ef[sel]))}
+            d = {"all": cmp(np.ones(len(sh), bool))}
+            edges = [0, 0.1, 0.25, 0.5, 0.75, 0.9, np.inf]
+            for lo, hi in zip(edges, edges[1:]):
+                d[f"ratio_{lo:g}-{hi:g}"] = cmp((ratio >= lo) & (ratio < hi))
+            for lo, hi in ((0, 2), (2, 4), (4, 7), (7, np.inf)):
+                d[f"nobs_{lo:g}-{hi:g}"] = cmp((nobs >= lo) & (nobs < hi))
+            nout = np.array([v[8] for _, v in sh])
+            mpx = np.array([v[9] for _, v in sh])
+            for lo, hi in ((0, 1), (1, 2), (2, 3), (3, np.inf)):
+                d[f"nout_{lo:g}-{hi:g}"] = cmp((nout >= lo) & (nout < hi))
+            for lo, hi in ((0, 2), (2, 5), (5, 10), (10, 20), (20, np.inf)):
+                d[f"maxpx_{lo:g}-{hi:g}"] = cmp((mpx >= lo) & (mpx < hi))
+            shadow[name] = d
+        out["shadow"] = shadow
+    return out
+
+
 def pose_lag(rec: _Recorder, align: dict, gt) -> dict:
     """Velocity-correlated error of the filter poses (lead 2 of issue 8): per frame kind, the least
     squares lag tau (ms) in p_est(t) - p_true(t) = -v_true(t) tau + c (c a constant offset; tau > 0:
@@ -252,7 +558,8 @@ def _overrides(cfg, sets: list[str]):
     return cfg
 
 
-def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | None = None) -> dict:
+def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | None = None,
+             seed: int | None = None, plane_probe_px: float = 0.0, depth_plane_px: float = 0.0) -> dict:
     from r2live_ti.config import Config
     from r2live_ti.estimator import Estimator
     from r2live_ti.eval import evaluate
@@ -265,6 +572,7 @@ def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | 
     from r2live_ti.types import PoseStamped
 
     m = MODES[mode]
+    seed = CASES[name]["seed"] if seed is None else int(seed)
     cfg = Config()
     wk = dict(enabled=m["window"], threaded=m["threaded"])
     for key in ("fix_lidar_poses", "apply_extrinsic"):
@@ -276,6 +584,8 @@ def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | 
     WindowIntegration.keep_lidar_landmarks = m.get("keep_lidar")
     WindowIntegration.apply_keyframe_poses = m.get("kf_poses", True)
     WindowIntegration.apply_landmarks = m.get("apply_lm", True)
+    from r2live_ti.estimator.window import SlidingWindow
+    SlidingWindow.landmark_diagnostics = True          # lm_var_ratio etc. for the shadow comparison
     src = open_source(path)
     cal = resolve_calibration(src.calibration(), cfg)
     td_true = float(cal.get("camera_time_offset_s", 0.0))
@@ -284,7 +594,17 @@ def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | 
         cal["camera_time_offset_s"] = m["td0"]
     est = Estimator(cfg, cal, VoxelMap(cfg.map, cfg.lidar))
     rec = _Recorder(est, snap_s)
+    rec.plane_probe_px = float(plane_probe_px)
     est.subscribe(rec)
+    orig_apply = WindowIntegration._apply_landmarks
+
+    def _apply_shadowed(self_, res, manager):
+        rec.on_window(res, manager)
+        return orig_apply(self_, res, manager)
+    WindowIntegration._apply_landmarks = _apply_shadowed
+    patch = plane_depth_patch(depth_plane_px) if depth_plane_px > 0 else None
+    if patch is not None:
+        patch[0]()
     gt_ns, gt_p, gt_R = [], [], []
     t0 = time.perf_counter()
     for r in src:
@@ -296,6 +616,9 @@ def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | 
         est.feed(r)
     est.finish()
     wall = time.perf_counter() - t0
+    WindowIntegration._apply_landmarks = orig_apply
+    if patch is not None:
+        patch[1]()
     src.close()
     ns = np.array(rec.ns, np.int64)
     order = np.argsort(ns, kind="stable")
@@ -309,8 +632,12 @@ def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | 
     win = getattr(handler, "window", None)
     gt3 = (gt_ns, np.array(gt_p), np.array(gt_R))
     lm = landmark_errors(rec, acc["alignment"], est.t0_ns, gt3, T_IC,
-                         build_world(CASES[name]["scenario"], CASES[name]["seed"]))
+                         build_world(CASES[name]["scenario"], seed))
     lag = pose_lag(rec, acc["alignment"], gt3)
+    intr = (cal.get("camera") or {}).get("intrinsics") or [np.nan]
+    lm["decomposition"] = error_decomposition(rec, acc["alignment"], est.t0_ns, gt3, T_IC,
+                                              build_world(CASES[name]["scenario"], seed),
+                                              float(intr[0]), float(cfg.camera.pixel_noise_px))
     tdt = np.array(rec.td).reshape(-1, 2)
     tdt = tdt[np.isfinite(tdt[:, 1])]
     td_half = float(np.mean(tdt[tdt[:, 0] >= 0.5 * tdt[-1, 0], 1])) if len(tdt) else float("nan")
@@ -323,7 +650,7 @@ def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | 
     if sw is not None and hasattr(sw, "R_IC"):            # the window's own extrinsic estimate (in-process runner)
         w_ext = (float(np.rad2deg(np.linalg.norm(log_so3(T_IC[:3, :3].T @ sw.R_IC)))),
                  float(np.linalg.norm(sw.p_IC - T_IC[:3, 3]) * 100))
-    return {"case": name, "mode": mode, "sets": list(sets or []), "pose_lag": lag,
+    return {"case": name, "seed": seed, "mode": mode, "sets": list(sets or []), "pose_lag": lag,
             "td_mean_second_half_err_ms": (td_half - td_true) * 1e3, "ate_rmse_m": acc["ate_rmse_m"], "ate_max_m": acc["ate_max_m"],
             "td_true_s": td_true, "td_final_s": td, "td_err_ms": (td - td_true) * 1e3,
             "landmarks": lm, "solve_ms": _stats(rec.solve_ms), "iterations": _stats(rec.iters),
@@ -353,12 +680,36 @@ def tables(results: list[dict]) -> str:
             return (f"{_f(lm.get(pre + 'median_m', float('nan')) * 100, 2)} / "
                     f"{_f(lm.get(pre + 'p90_m', float('nan')) * 100, 2)} ({lm.get(pre + 'n', 0)})")
         lines.append("| " + " | ".join([
-            r["case"], r["mode"], " ".join(r.get("sets", [])) or "-", _f(r["ate_rmse_m"]), _f(r["ate_max_m"]),
+            f"{r['case']}/s{r.get('seed', '-')}", r["mode"], " ".join(r.get("sets", [])) or "-", _f(r["ate_rmse_m"]), _f(r["ate_max_m"]),
             _f(r["td_final_s"] * 1e3, 2), _f(r["td_err_ms"], 2), _f(r.get("td_mean_second_half_err_ms"), 2),
             lmc(""), lmc("tri_"), lmc("lidar_"),
             f"{_f(lag.get('pos_lag_ms'), 2)} / {_f(lag.get('rot_lag_ms'), 2)}",
             f"{_f(cpu.get('median'), 1)} / {_f(cpu.get('p95'), 1)}", _f(r["iterations"]["median"], 0),
             f"{_f(c['median'], 1)} / {_f(c['p95'], 1)}", _f(r["wall_s"], 0)]) + " |")
+    return "\n".join(lines)
+
+
+def decomposition_table(results: list[dict]) -> str:
+    """Landmark error decomposition (cm; shares of the mean-square 3-D error)."""
+    h = ["case", "mode", "part", "kind", "n", "total med/p90", "pose med/p90", "depth |e| med/p90", "depth mean",
+         "share pose/struct/cross", "disc frac", "smooth depth med/p90/mean", "disc depth med/p90/mean", "lateral px-noise med"]
+    lines = ["| " + " | ".join(h) + " |", "|" + "---|" * len(h)]
+    c = lambda x: _f(100 * x if isinstance(x, float) else float("nan"), 2)      # noqa: E731
+    for r in results:
+        dec = r["landmarks"].get("decomposition", {})
+        for part in ("placement", "current"):
+            for kind, d in dec.get(part, {}).items():
+                if not d.get("n"):
+                    continue
+                lines.append("| " + " | ".join([
+                    f"{r['case']}/s{r.get('seed', '-')}", r["mode"], part, kind, str(d["n"]),
+                    f"{c(d['total_median_m'])} / {c(d['total_p90_m'])}", f"{c(d['pose_median_m'])} / {c(d['pose_p90_m'])}",
+                    f"{c(d['depth_abs_median_m'])} / {c(d['depth_abs_p90_m'])}", c(d["depth_mean_m"]),
+                    f"{_f(d['share_pose'], 2)} / {_f(d['share_structure'], 2)} / {_f(d['share_cross'], 2)}",
+                    _f(d["frac_discontinuity"], 2),
+                    f"{c(d.get('smooth_depth_abs_median_m'))} / {c(d.get('smooth_depth_abs_p90_m'))} / {c(d.get('smooth_depth_mean_m'))}",
+                    f"{c(d.get('disc_depth_abs_median_m'))} / {c(d.get('disc_depth_abs_p90_m'))} / {c(d.get('disc_depth_mean_m'))}",
+                    c(d.get("lateral_px_noise_median_m"))]) + " |")
     return "\n".join(lines)
 
 
@@ -373,22 +724,32 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[],
                     help="config override section.key=value (YAML value), e.g. window.lidar_pose_cov_scale=10; repeatable")
     ap.add_argument("--threads", type=int, default=1, help="Taichi CPU threads (accuracy does not depend on it)")
+    ap.add_argument("--plane-probe-px", type=float, default=0.0,
+                    help="diagnostic: also place each new LiDAR landmark on a plane fitted to the LiDAR points within "
+                         "this many px of its feature and compare with the z-buffer depth (landmarks.decomposition.plane_probe)")
+    ap.add_argument("--depth-plane-px", type=float, default=0.0,
+                    help="diagnostic: the LiDAR depth of new landmarks from a plane fitted to the points within this many "
+                         "px of the feature (a patched LidarDepthLookup.__call__; 0 = the z-buffer as shipped)")
+    ap.add_argument("--seeds", type=int, nargs="*", default=None,
+                    help="simulation seeds (default: each case's own); others are simulated into --cache once")
     args = ap.parse_args()
 
     from r2live_ti import runtime
     runtime.init(args.arch, cpu_max_num_threads=args.threads)
     results = []
-    for name in args.cases:
-        path = recording(name, args.cache)
+    for name, seed in [(n, s) for n in args.cases for s in (args.seeds or [CASES[n]["seed"]])]:
+        path = recording(name, args.cache, seed)
         for mode in args.modes:
-            r = run_case(name, mode, path, args.snap_s, args.sets)
+            r = run_case(name, mode, path, args.snap_s, args.sets, seed, args.plane_probe_px, args.depth_plane_px)
+            r["depth_plane_px"] = args.depth_plane_px
             results.append(r)
-            print(f"{name}/{mode} {' '.join(args.sets)}: ATE {_f(r['ate_rmse_m'])} m, t_d {_f(r['td_final_s'] * 1e3, 2)} ms, "
+            print(f"{name}/s{seed}/{mode} {' '.join(args.sets)}: ATE {_f(r['ate_rmse_m'])} m, t_d {_f(r['td_final_s'] * 1e3, 2)} ms, "
                   f"lag {r['pose_lag']}, solve {r['solve_ms']}, wall {r['wall_s']:.0f} s", file=sys.stderr)
             if args.json:
                 with open(args.json, "a") as f:
                     f.write(json.dumps(r, default=float) + "\n")
     print(tables(results))
+    print(decomposition_table(results))
 
 
 if __name__ == "__main__":

@@ -621,3 +621,54 @@ def test_echoed_window_estimate_keeps_the_entry_landmark_prior():
             np.testing.assert_array_equal(w._lms[i0].P0, res.P_G[0])
         np.testing.assert_allclose(w._lms[i1].P0, res.P_G[1] + 0.05)        # refreshed either way
         np.testing.assert_allclose(w._lms[i1].info, 1e6 * np.eye(3), rtol=1e-9)
+
+
+def test_window_result_reports_observations_and_variance_ratio_along_the_prior_ray():
+    """lm_n_obs counts each landmark's active observations; lm_var_ratio (posterior / prior variance
+    along the prior's weakest direction) is in (0, 1] for full-weight (LiDAR-depth) priors and smaller
+    for a landmark seen by more keyframes."""
+    from r2live_ti.estimator.window import SlidingWindow
+    from window_synth import CAMERA, G_G, P_IC_TRUE, R_IC_TRUE, make_window, window_config
+
+    cfg = window_config(keyframes=6)
+    sw = make_window(seed=7, K=6, n_landmarks=30, config=cfg, lm_std_m=0.3)
+    w = SlidingWindow(cfg, CAMERA, R_IC_TRUE, P_IC_TRUE, sw.td_used, G_G)
+    assert w.landmark_diagnostics is False                              # off by default: no cost per solve
+    w.landmark_diagnostics = True
+    full = {i: (e[0], e[1], True) for i, e in sw.landmarks.items()}     # full-weight priors, as LiDAR depth
+    for kf in sw.inputs:
+        w.add_keyframe(kf, full)
+    lm_ids, _, obs, _, _ = w.problem()
+    res = w.solve()
+    expect = np.bincount(obs.lm[obs.active], minlength=lm_ids.size)
+    np.testing.assert_array_equal(res.lm_n_obs, expect)
+    assert np.all(res.lm_var_ratio > 0) and np.all(res.lm_var_ratio <= 1.0 + 1e-9)
+    few, many = res.lm_n_obs <= 2, res.lm_n_obs >= 5
+    if few.any() and many.any():
+        assert np.median(res.lm_var_ratio[many]) < np.median(res.lm_var_ratio[few])
+
+
+def test_window_result_counts_outlying_observations_per_landmark():
+    """lm_n_outliers / lm_max_px / lm_n_views: a landmark moved far off its true position shows
+    outlying observations in the keyframes that see it; the others have none."""
+    from r2live_ti.estimator.window import SlidingWindow
+    from window_synth import CAMERA, G_G, P_IC_TRUE, R_IC_TRUE, make_window, window_config
+
+    cfg = window_config(keyframes=6, outlier_gate_px=10.0, max_iterations=1)
+    sw = make_window(seed=8, K=6, n_landmarks=30, config=cfg, lm_std_m=0.0)
+    lms = {i: (np.array(sw.P_true[i], float), 1e-8 * np.eye(3), True) for i in sw.landmarks}  # held at the truth
+    bad = sorted(lms)[0]
+    c = np.array(sw.truth[0].p_GI)
+    lms[bad] = (c + 0.5 * (lms[bad][0] - c), 1e-8 * np.eye(3), True)        # half-way to the camera, held there
+    w = SlidingWindow(cfg, CAMERA, R_IC_TRUE, P_IC_TRUE, sw.td_used, G_G)
+    for kf in sw.inputs:
+        w.add_keyframe(kf, lms)
+    assert w.solve().lm_n_outliers is None                                 # diagnostics off: not computed
+    w.landmark_diagnostics = True
+    res = w.solve()
+    k = int(np.flatnonzero(res.ids == bad)[0])
+    others = np.arange(res.ids.size) != k
+    assert res.lm_n_views[k] >= 3 and 2 * res.lm_n_outliers[k] >= res.lm_n_views[k]    # no single point explains it
+    assert res.lm_max_px[k] > 10.0
+    assert np.all(res.lm_n_outliers[others] == 0) and np.all(res.lm_max_px[others] < 10.0)
+    assert np.all(res.lm_n_views >= res.lm_n_obs)

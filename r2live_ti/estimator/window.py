@@ -101,6 +101,13 @@ class WindowResult:
     frame_indices: list = field(default_factory=list)
     converged: bool = False
     cov_keyframes: np.ndarray | None = None      # (K, 15, 15) marginal covariances of the states
+    lm_n_obs: np.ndarray | None = None           # (N,) active observations of each landmark
+    lm_var_ratio: np.ndarray | None = None       # (N,) posterior / front-end prior variance along the
+                                                 # prior's weakest direction (the ray of a LiDAR-depth landmark)
+    lm_n_outliers: np.ndarray | None = None      # (N,) observations beyond window.outlier_gate_px (or behind
+                                                 # the camera) at the final estimate
+    lm_max_px: np.ndarray | None = None          # (N,) largest reprojection error (px) at the final estimate
+    lm_n_views: np.ndarray | None = None         # (N,) all window observations (active or gated)
 
 
 @dataclass
@@ -133,6 +140,8 @@ class SlidingWindow:
     centre of their prior; g_G (3,) gravity in G (m/s^2); cov_globals (7, 7) optional prior
     covariance of [dr_IC, dp_IC, dt_d] (default: filter.init_ext_*_std and
     window.time_offset_prior_std_s)."""
+
+    landmark_diagnostics: bool = False       # always fill WindowResult.lm_var_ratio ... (bench_window_e2e)
 
     def __init__(self, config: Config, camera: CameraModel, R_IC, p_IC, td_s: float, g_G,
                  cov_globals: np.ndarray | None = None):
@@ -357,6 +366,8 @@ class SlidingWindow:
         x, info = levenberg_marquardt(x, obs, fac, act, int(self.cfg.max_iterations),
                                       abs_tol=float(self.cfg.convergence_chi2))
         self._store(lm_ids, x)
+        diag = self._diagnostics_wanted()
+        n_out, max_px, n_views = self._landmark_residuals(lm_ids, x, obs) if diag else (None, None, None)
         cov_s, cov_P = covariances(info.system, act)
         K = x.K
         o = KF_DIM * K
@@ -365,7 +376,43 @@ class SlidingWindow:
                             cov_s[o:, o:].copy(), [self._copy_state(k.state) for k in self._kfs],
                             info.iterations, info.cost_initial, info.cost_final,
                             (time.perf_counter() - t0) * 1e3, int(np.count_nonzero(obs.active)),
-                            int(np.count_nonzero(~obs.active)), self.frame_indices, info.converged, cov_kf)
+                            int(np.count_nonzero(~obs.active)), self.frame_indices, info.converged, cov_kf,
+                            np.bincount(obs.lm[obs.active], minlength=lm_ids.size) if lm_ids.size else np.zeros(0, int),
+                            self._var_ratio(lm_ids, cov_P) if diag else None, n_out, max_px, n_views)
+
+    def _diagnostics_wanted(self) -> bool:
+        """The per-landmark lm_var_ratio / lm_n_outliers / lm_max_px / lm_n_views (about 0.5 ms per
+        solve of 1500 observations) only when `landmark_diagnostics` is set (bench_window_e2e)."""
+        return bool(self.landmark_diagnostics)
+
+    def _landmark_residuals(self, lm_ids: np.ndarray, x: Variables, obs: Observations):
+        """Per landmark, at estimate x over all its window observations (gated or not): the count
+        beyond window.outlier_gate_px or behind window.min_depth_m, the largest error (px) and the
+        number of observations."""
+        N = lm_ids.size
+        if not N or not len(obs):
+            return np.zeros(N, np.int64), np.zeros(N), np.zeros(N, np.int64)
+        t = reprojection_factor(x.P[obs.lm], x.R[obs.kf], x.p[obs.kf], x.R_IC, x.p_IC, obs.xy, obs.vel,
+                                x.td_s - obs.td_used, obs.S, jacobians=False)
+        e_px = np.linalg.norm(t.r, axis=1) * self.pixel_noise_px
+        gate = float(self.cfg.outlier_gate_px) if self.cfg.outlier_gate_px > 0 else np.inf
+        bad = ~(t.depth > self.cfg.min_depth_m) | ~np.isfinite(e_px) | (e_px > gate)
+        max_px = np.zeros(N)
+        np.maximum.at(max_px, obs.lm, np.where(np.isfinite(e_px), e_px, np.inf))
+        return (np.bincount(obs.lm[bad], minlength=N).astype(np.int64), max_px,
+                np.bincount(obs.lm, minlength=N).astype(np.int64))
+
+    def _var_ratio(self, lm_ids: np.ndarray, cov_P: np.ndarray) -> np.ndarray:
+        """Posterior / prior variance along each landmark's weakest prior direction (the eigenvector
+        of the front end's information with the smallest eigenvalue): < 1 where the window's views
+        add information along it (for a LiDAR-depth landmark: along the ray, its depth)."""
+        if not lm_ids.size:
+            return np.zeros(0)
+        info = np.array([self._lms[int(i)].info for i in lm_ids]).reshape(-1, 3, 3)
+        lam, V = np.linalg.eigh(info)
+        u = V[:, :, 0]
+        post = np.einsum("ni,nij,nj->n", u, np.asarray(cov_P, np.float64).reshape(-1, 3, 3), u)
+        return post * np.maximum(lam[:, 0], 1e-300)
 
     @staticmethod
     def _copy_state(s: KeyframeState) -> KeyframeState:
