@@ -369,48 +369,10 @@ def _true_cameras(rec: _Recorder, t0_ns: int, gt, T_IC, fi: np.ndarray):
     return R_GI @ T_IC[:3, :3], np.einsum("nij,j->ni", R_GI, T_IC[:3, 3]) + p_GI
 
 
-def error_decomposition(rec: _Recorder, align: dict, t0_ns: int, gt, T_IC, world, f_px: float,
-                        pixel_noise_px: float) -> dict:
-    """Landmark error = pose part + structure part (eval.landmarks.decompose_errors), split into
-    LiDAR-placed and triangulated:
-    placement  each landmark when first positioned, referenced to its anchor frame (the keyframe it
-               was placed at): total = SE(3)-aligned position vs the true surface on its ray,
-               pose = what the filter's pose error at the anchor contributes, structure = the depth
-               error along the ray with the true anchor pose (LiDAR depth, or triangulation);
-               discontinuity = the true range changes > 10 cm within 1 px of the ray;
-               lateral_px_noise = pixel_noise_px / f x range, the across-ray error the metric does not see
-    current    the snapshots (as landmark_errors), referenced to the frame that last saw each landmark
-    shadow     every window estimate of a landmark (pooled over solves) vs the front end's position at
-               the same moment, structure error with the pose of the solve's newest keyframe (the frame the filter
-               uses it from next), binned by posterior/prior variance ratio along the prior's weakest
-               direction and by window observations."""
-    from r2live_ti.eval.landmarks import decompose_errors, reexpress_in_true_frame, transform_points
-    from r2live_ti.sim.raycast import RayCaster
-
-    caster = RayCaster(world)
-    cast = lambda o, d: caster.cast(o, d, 200.0).t_m          # noqa: E731
-    R_a, t_a, s_a = np.array(align["R"]), np.array(align["t"]), float(align["scale"])
-    nimg = len(rec.image_t)
-    cR, cp = np.array(rec.cam_R), np.array(rec.cam_p)
-    out = {"frame_mismatch": rec.frame_mismatch}
-
-    def decomp(P, fi, probe, est_pose=None):
-        Rt, ct = _true_cameras(rec, t0_ns, gt, T_IC, fi)
-        eR, ep = (cR[fi], cp[fi]) if est_pose is None else est_pose
-        S = reexpress_in_true_frame(P, eR, ep, Rt, ct)
-        return decompose_errors(transform_points(R_a, t_a, P, s_a), S, ct, cast,
-                                probe_rad=probe / f_px if probe else 0.0)
-
-    def split(dec, tri, extra=None):
-        res = {}
-        for name, m in (("lidar", ~tri), ("tri", tri)):
-            sm = dec.summary(m)
-            if sm.get("n", 0):
-                sm["lateral_px_noise_median_m"] = float(np.median(pixel_noise_px / f_px * dec.range_m[m & dec.valid]))
-            res[name] = sm
-        return res
-
-    # 1. placement (anchor frame)
+def _placement_errors(rec, nimg: int, decomp, split) -> dict:
+    """Section "placement" of error_decomposition: each landmark at its anchor keyframe, and the
+    LiDAR-placed ones' depth error by the surface's range slope."""
+    out = {}
     ids = [i for i, a in rec.anchor.items() if a[0] < nimg]
     if ids:
         fi = np.array([rec.anchor[i][0] for i in ids])
@@ -430,7 +392,13 @@ def error_decomposition(rec: _Recorder, align: dict, t0_ns: int, gt, T_IC, world
                                         "abs_p90_m": float(np.percentile(np.abs(e), 90)), "mean_m": float(np.mean(e)),
                                         "range_median_m": float(np.median(dec.range_m[m]))}
         out["placement_lidar_by_slope_m_per_px"] = by
-    # 1b. the plane-fit placement of the same LiDAR landmarks (diagnostic, --plane-probe-px)
+    return out
+
+
+def _plane_probe_errors(rec, nimg: int, decomp) -> dict:
+    """Section "plane_probe": the plane-fit placement of the same LiDAR landmarks against the
+    z-buffer's (diagnostic, --plane-probe-px)."""
+    out = {}
     pl = [i for i in rec.plane if i in rec.anchor and rec.anchor[i][0] < nimg]
     if pl:
         fi = np.array([rec.anchor[i][0] for i in pl])
@@ -446,14 +414,13 @@ def error_decomposition(rec: _Recorder, align: dict, t0_ns: int, gt, T_IC, world
                              "zbuffer_mean_m": float(np.mean(d_z.depth_err_m[m])), "plane_mean_m": float(np.mean(d_p.depth_err_m[m]))}
         cmp["coverage"] = len(pl) / max(1, sum(1 for a in rec.anchor.values() if not a[1]))
         out["plane_probe"] = cmp
-    # 2. current (snapshots, last-seen frame)
-    if rec.snaps:
-        P = np.concatenate([s[0] for s in rec.snaps])
-        fi = np.concatenate([s[1] for s in rec.snaps])
-        tri = np.concatenate([s[2] for s in rec.snaps])
-        ok = fi < nimg
-        out["current"] = split(decomp(P[ok], fi[ok], 0.0), tri[ok])
-    # 3. shadow (window estimate vs front end)
+    return out
+
+
+def _shadow_errors(rec, nimg: int, decomp) -> dict:
+    """Section "shadow": every window estimate vs the front end's position at the same moment,
+    binned by variance ratio, observations, outlying observations and largest error."""
+    out = {}
     sh = [(None, v) for v in rec.shadow if 0 <= v[5] < nimg]
     if sh:
         Pw = np.array([v[0] for _, v in sh])
@@ -497,6 +464,62 @@ def error_decomposition(rec: _Recorder, align: dict, t0_ns: int, gt, T_IC, world
                 d[f"maxpx_{lo:g}-{hi:g}"] = cmp((mpx >= lo) & (mpx < hi))
             shadow[name] = d
         out["shadow"] = shadow
+    return out
+
+
+def error_decomposition(rec: _Recorder, align: dict, t0_ns: int, gt, T_IC, world, f_px: float,
+                        pixel_noise_px: float) -> dict:
+    """Landmark error = pose part + structure part (eval.landmarks.decompose_errors), split into
+    LiDAR-placed and triangulated:
+    placement  each landmark when first positioned, referenced to its anchor frame (the keyframe it
+               was placed at): total = SE(3)-aligned position vs the true surface on its ray,
+               pose = what the filter's pose error at the anchor contributes, structure = the depth
+               error along the ray with the true anchor pose (LiDAR depth, or triangulation);
+               discontinuity = the true range changes > 10 cm within 1 px of the ray;
+               lateral_px_noise = pixel_noise_px / f x range, the across-ray error the metric does not see
+    current    the snapshots (as landmark_errors), referenced to the frame that last saw each landmark
+    shadow     every window estimate of a landmark (pooled over solves) vs the front end's position at
+               the same moment, structure error with the pose of the solve's newest keyframe (the frame the filter
+               uses it from next), binned by posterior/prior variance ratio along the prior's weakest
+               direction and by window observations."""
+    from r2live_ti.eval.landmarks import decompose_errors, reexpress_in_true_frame, transform_points
+    from r2live_ti.sim.raycast import RayCaster
+
+    caster = RayCaster(world)
+    cast = lambda o, d: caster.cast(o, d, 200.0).t_m          # noqa: E731
+    R_a, t_a, s_a = np.array(align["R"]), np.array(align["t"]), float(align["scale"])
+    nimg = len(rec.image_t)
+    cR, cp = np.array(rec.cam_R), np.array(rec.cam_p)
+    out = {"frame_mismatch": rec.frame_mismatch}
+
+    def decomp(P, fi, probe, est_pose=None):
+        Rt, ct = _true_cameras(rec, t0_ns, gt, T_IC, fi)
+        eR, ep = (cR[fi], cp[fi]) if est_pose is None else est_pose
+        S = reexpress_in_true_frame(P, eR, ep, Rt, ct)
+        return decompose_errors(transform_points(R_a, t_a, P, s_a), S, ct, cast,
+                                probe_rad=probe / f_px if probe else 0.0)
+
+    def split(dec, tri, extra=None):
+        res = {}
+        for name, m in (("lidar", ~tri), ("tri", tri)):
+            sm = dec.summary(m)
+            if sm.get("n", 0):
+                sm["lateral_px_noise_median_m"] = float(np.median(pixel_noise_px / f_px * dec.range_m[m & dec.valid]))
+            res[name] = sm
+        return res
+
+    # 1. placement (anchor frame); 1b. the plane-fit placement (--plane-probe-px)
+    out.update(_placement_errors(rec, nimg, decomp, split))
+    out.update(_plane_probe_errors(rec, nimg, decomp))
+    # 2. current (snapshots, last-seen frame)
+    if rec.snaps:
+        P = np.concatenate([s[0] for s in rec.snaps])
+        fi = np.concatenate([s[1] for s in rec.snaps])
+        tri = np.concatenate([s[2] for s in rec.snaps])
+        ok = fi < nimg
+        out["current"] = split(decomp(P[ok], fi[ok], 0.0), tri[ok])
+    # 3. shadow (window estimate vs front end)
+    out.update(_shadow_errors(rec, nimg, decomp))
     return out
 
 

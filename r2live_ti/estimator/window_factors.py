@@ -41,7 +41,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from ..errors import EstimatorError
-from ..geometry.so3 import _SERIES_ANGLE, exp_so3, jr_inv_single, log_so3, log_so3_single
+from ..geometry.so3 import SERIES_ANGLE, exp_so3, jr_inv_single, log_so3, log_so3_single
 
 __all__ = ["reprojection_factor", "huber_weights", "huber_cost", "sqrt_information",
            "PosePrior", "LinearPrior", "inv3_batch", "ReprojectionTerms", "ImuEdges",
@@ -54,7 +54,7 @@ _MIN_Z = 1e-9
 # --------------------------------------------------------------------------------------------
 # SO(3) for small batches (K keyframes, E edges): geometry.so3's formulas with fewer temporaries
 # (NumPy call overhead dominates at these sizes). I + a [r]x + b [r]x^2 with [r]x^2 = r r^T - |r|^2 I
-# (as geometry.so3's single-element forms); the coefficients' Taylor series below _SERIES_ANGLE.
+# (as geometry.so3's single-element forms); the coefficients' Taylor series below SERIES_ANGLE.
 # --------------------------------------------------------------------------------------------
 
 _SKEW9 = np.zeros((3, 9))                     # r @ _SKEW9 = [r]x flattened (row-major)
@@ -72,7 +72,7 @@ def _poly_batch(r: np.ndarray, t2: np.ndarray, a, b: np.ndarray) -> np.ndarray:
 
 
 def _series_AB(t2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """sin t / t and (1 - cos t) / t^2 by their Taylor series (t < _SERIES_ANGLE: the first omitted
+    """sin t / t and (1 - cos t) / t^2 by their Taylor series (t < SERIES_ANGLE: the first omitted
     terms, t^8/9! and t^8/10!, are below 1.1e-16)."""
     A = 1.0 - t2 / 6.0 + t2 * t2 / 120.0 - t2 * t2 * t2 / 5040.0
     B = 0.5 - t2 / 24.0 + t2 * t2 / 720.0 - t2 * t2 * t2 / 40320.0
@@ -92,7 +92,7 @@ def _series_D(t2: np.ndarray) -> np.ndarray:
     return 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2 * t2 * t2 / 1209600.0
 
 
-_SERIES_T2 = _SERIES_ANGLE * _SERIES_ANGLE
+_SERIES_T2 = SERIES_ANGLE * SERIES_ANGLE
 
 
 def exp_so3_batch(r: np.ndarray) -> np.ndarray:
@@ -122,7 +122,7 @@ def jr_batch(r: np.ndarray) -> np.ndarray:
     if np.all(t2 < _SERIES_T2):
         return _poly_batch(r, t2, -_series_AB(t2)[1], _series_C(t2))
     t = np.sqrt(t2)
-    small = t < _SERIES_ANGLE
+    small = t < SERIES_ANGLE
     ts = np.where(small, 1.0, t)
     C = np.where(small, _series_C(t2), (ts - np.sin(ts)) / (ts * ts * ts))
     return _poly_batch(r, t2, -_exact_AB(t)[1], C)
@@ -135,7 +135,7 @@ def jr_inv_batch(r: np.ndarray) -> np.ndarray:
     if np.all(t2 < _SERIES_T2):
         return _poly_batch(r, t2, 0.5, _series_D(t2))
     t = np.sqrt(t2)
-    small = t < _SERIES_ANGLE
+    small = t < SERIES_ANGLE
     ts = np.where(small, 1.0, t)
     D = np.where(small, _series_D(t2), 1.0 / (ts * ts) - 1.0 / (2.0 * ts * np.tan(0.5 * ts)))
     return _poly_batch(r, t2, 0.5, D)

@@ -29,7 +29,7 @@ __all__ = [
 
 _EYE3 = np.eye(3)
 # Below this angle (rad) the Jacobian coefficients use their Taylor series (no cancellation).
-_SERIES_ANGLE = 0.05
+SERIES_ANGLE = 0.05
 
 
 def _vec3(v) -> np.ndarray:
@@ -70,9 +70,9 @@ def _coeffs_AB(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _coeff_C(t: np.ndarray) -> np.ndarray:
-    """C = (t - sin t)/t^3; Taylor series below `_SERIES_ANGLE`."""
+    """C = (t - sin t)/t^3; Taylor series below `SERIES_ANGLE`."""
     t2 = t * t
-    small = t < _SERIES_ANGLE
+    small = t < SERIES_ANGLE
     ts = np.where(small, 1.0, t)
     direct = (ts - np.sin(ts)) / (ts * ts * ts)
     series = 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0 - t2 * t2 * t2 / 362880.0
@@ -82,7 +82,7 @@ def _coeff_C(t: np.ndarray) -> np.ndarray:
 def _coeff_D(t: np.ndarray) -> np.ndarray:
     """D = 1/t^2 - (1 + cos t)/(2 t sin t), the [r]x^2 coefficient of eq. (23); series for small t."""
     t2 = t * t
-    small = t < _SERIES_ANGLE
+    small = t < SERIES_ANGLE
     ts = np.where(small, 1.0, t)
     # (1 + cos t) / (2 t sin t) == 1 / (2 t tan(t/2)), free of cancellation near t = pi
     direct = 1.0 / (ts * ts) - 1.0 / (2.0 * ts * np.tan(0.5 * ts))
@@ -203,17 +203,17 @@ def _single_AB(t2: float) -> tuple[float, float]:
 
 
 def _single_C(t2: float) -> float:
-    """(t - sin t)/t^3 as `_coeff_C` (same series below `_SERIES_ANGLE`)."""
+    """(t - sin t)/t^3 as `_coeff_C` (same series below `SERIES_ANGLE`)."""
     t = math.sqrt(t2)
-    if t < _SERIES_ANGLE:
+    if t < SERIES_ANGLE:
         return 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0 - t2 * t2 * t2 / 362880.0
     return (t - math.sin(t)) / (t2 * t)
 
 
 def _single_D(t2: float) -> float:
-    """1/t^2 - (1 + cos t)/(2 t sin t) as `_coeff_D` (same series below `_SERIES_ANGLE`)."""
+    """1/t^2 - (1 + cos t)/(2 t sin t) as `_coeff_D` (same series below `SERIES_ANGLE`)."""
     t = math.sqrt(t2)
-    if t < _SERIES_ANGLE:
+    if t < SERIES_ANGLE:
         return 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2 * t2 * t2 / 1209600.0
     return 1.0 / t2 - 1.0 / (2.0 * t * math.tan(0.5 * t))
 
