@@ -347,3 +347,43 @@ def test_lidar_depth_std_follows_the_surface_slope_and_edges():
     empty.prepare(np.eye(3), np.zeros(3))
     ul = cam.unproject(np.array([[100.0, 240.0]]))
     assert lidar_depth_std(empty, cam, np.eye(3), np.zeros(3), ul * 4.0 / ul[:, 2:3], floor, fallback)[0] == fallback
+
+
+def test_depth_edge_placements_are_undone_and_smooth_ones_kept():
+    """Fast: camera.depth_prior_max_std_m undoes a LiDAR placement whose map-based along-ray std is
+    above it (a feature beside a 2 m depth step goes back to "pending", without a position) and
+    keeps one on a smooth plane (its covariance along the ray becomes the floor); 0 keeps both."""
+    from types import SimpleNamespace
+
+    from r2live_ti.config import Config, replace
+    from r2live_ti.estimator.vio import LidarDepthLookup, VisualFrontEnd, lidar_depth_std
+    from r2live_ti.estimator.vision.landmarks import Landmark
+
+    cam = _camera()
+    cal = {"camera": {"model": "pinhole", "distortion_model": "radtan", "width": 640, "height": 480,
+                      "intrinsics": [400.0, 400.0, 320.0, 240.0], "distortion": [0.0, 0.0, 0.0, 0.0]}}
+    rng = np.random.default_rng(11)
+    dirs = np.column_stack([rng.uniform(-0.9, 0.9, 300000), rng.uniform(-0.7, 0.7, 300000), np.ones(300000)])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    far = dirs * _plane_depth(np.array([0.0, 0.0, 1.0]), 4.0, dirs)[:, None]
+    near = dirs * _plane_depth(np.array([0.0, 0.0, 1.0]), 2.0, dirs)[:, None]
+    look = LidarDepthLookup(cam, keep_scans=1, cell_px=8)
+    look.add_points(np.vstack([far[far[:, 0] > 0.0], near[near[:, 0] <= 0.0]]))   # a step at u = cx
+    look.prepare(np.eye(3), np.zeros(3))
+    u_edge = cam.unproject(np.array([[cam.cx - 4.0, 240.0]]))[0]                  # on the near face, half a cell from the step
+    u_flat = cam.unproject(np.array([[500.0, 240.0]]))[0]                         # on the far plane, far from it
+    P = {0: u_edge * 2.0 / u_edge[2], 1: u_flat * 4.0 / u_flat[2]}
+    c = Config().camera
+    std = lidar_depth_std(look, cam, np.eye(3), np.zeros(3), np.array([P[0], P[1]]), c.depth_prior_std_min_m,
+                          c.depth_prior_std_m)
+    assert std[0] > 0.2 > std[1]                                                   # the edge above the cap, the plane below
+    for cap, undone in ((0.2, True), (0.0, False)):
+        fe = VisualFrontEnd(replace(Config(), camera={"depth_prior_max_std_m": cap}), cal, depth_lookup=look)
+        for i, p in P.items():
+            fe.landmarks.landmarks[i] = Landmark(i, 0, 0, status="depth_prior", P_G=p.copy(), cov_G=0.01 * np.eye(3))
+        fe._depth_prior_cov(SimpleNamespace(ids=np.array([0, 1])), np.eye(3), np.zeros(3))
+        edge, flat = fe.landmarks.landmarks[0], fe.landmarks.landmarks[1]
+        assert (edge.status == "pending" and edge.P_G is None) == undone
+        assert flat.status == "depth_prior" and flat.P_G is not None
+        ray = u_flat / np.linalg.norm(u_flat)
+        assert ray @ flat.cov_G @ ray == pytest.approx(std[1] ** 2, rel=1e-9)   # the map-based std, along the ray

@@ -238,8 +238,12 @@ class VisualFrontEnd:
         u = (P - p_GC) / np.linalg.norm(P - p_GC, axis=1, keepdims=True)
         uu = u[:, :, None] * u[:, None, :]
         Q = np.eye(3) - uu
+        cap = float(cc.depth_prior_max_std_m)
         for k, i in enumerate(new):
             lm = lms[i]
+            if cap > 0.0 and std[k] > cap:                # a depth edge: undo the placement
+                lm.status, lm.P_G, lm.cov_G = "pending", None, None
+                continue
             lm.cov_G = std[k] ** 2 * uu[k] + Q[k] @ lm.cov_G @ Q[k]
 
     def _update_anchors(self, tf: TrackFrame, nav: NavState) -> None:
