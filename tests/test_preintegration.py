@@ -244,12 +244,15 @@ def test_noise_from_config_and_zero_noise():
 
 
 def test_batched_exp_jr_matches_geometry():
-    from r2live_ti.estimator.preintegration import _exp_jr_batch
+    """The batched (Exp, J_r) pair the preintegration uses (geometry.so3.exp_and_jr_batch), on mixed
+    and all-small batches."""
     from r2live_ti.geometry import jr
+    from r2live_ti.geometry.so3 import exp_and_jr_batch
 
     rng = np.random.default_rng(15)
     r = np.vstack([rng.normal(size=(20, 3)), rng.normal(size=(20, 3)) * 1e-3, rng.normal(size=(5, 3)) * 1e-9,
                    np.zeros((1, 3)), [[0.0, 0.049, 0.0], [0.0, 0.051, 0.0]]])
-    E, J = _exp_jr_batch(r)
-    np.testing.assert_allclose(E, exp_so3(r), atol=1e-15)
-    np.testing.assert_allclose(J, jr(r), atol=1e-15)
+    for rr in (r, r[20:-1]):                     # mixed angles; only angles below 0.05 rad (the series path)
+        E, J = exp_and_jr_batch(rr)
+        np.testing.assert_allclose(E, exp_so3(rr), atol=1e-15)
+        np.testing.assert_allclose(J, jr(rr), atol=1e-15)

@@ -1,4 +1,4 @@
-"""Sliding-window solver fast paths (issue 8 speed): the lean SO(3) batches, the IMU Jacobian
+"""Sliding-window solver fast paths (issue 8 speed): geometry.so3's lean SO(3) batches, the IMU Jacobian
 template, the batched rotation normalisation and the covariance recovery against their
 straightforward definitions (geometry.so3, Preintegration-free dense algebra)."""
 from __future__ import annotations
@@ -8,10 +8,9 @@ import pytest
 
 from r2live_ti.estimator import window_solver as ws
 from r2live_ti.estimator.window import SlidingWindow
-from r2live_ti.estimator.window_factors import (ImuEdges, exp_and_jr_batch, exp_so3_batch, imu_edges_jacobian,
-                                                imu_edges_linearize, jr_batch, jr_inv_batch, log_so3_batch,
-                                                reprojection_sorted)
+from r2live_ti.estimator.window_factors import ImuEdges, imu_edges_jacobian, imu_edges_linearize, reprojection_sorted
 from r2live_ti.geometry import so3
+from r2live_ti.geometry.so3 import exp_and_jr_batch, exp_so3_batch, jr_batch, jr_inv_batch, log_so3_batch
 
 from window_synth import CAMERA, G_G, P_IC_TRUE, R_IC_TRUE, make_window, window_config
 

@@ -43,6 +43,7 @@ import numpy as np
 
 from ..config import ImuConfig
 from ..errors import EstimatorError, InitializationError
+from ..geometry.so3 import SKEW9
 from .state import DIM, LAYOUT, FilterState, NavState
 
 log = logging.getLogger(__name__)
@@ -261,15 +262,12 @@ _BATCH_FIELDS = ("t0_s", "dt_s", "R_GI", "p_GI", "v_G", "w_I", "a_G")
 # So P_K = Phi P Phi^T + sum_k W_k diag(q_k) W_k^T needs no sequential matrix products; at the
 # end dr = M_K^T rho (M_0 = I: no change of coordinates at the start, nor any use of R_0^T R_0 = I).
 
-# [r]x flattened row-major = r @ _SKEW_MAP
-_SKEW_MAP = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0],
-                      [0, -1, 0, 1, 0, 0, 0, 0, 0]], np.float64)
 _Y = np.r_[0:6, 12:15]          # the error-state rows of [dr, dp, dv] (the 9 that F_dx changes)
 
 
 def _skew_batch(v: np.ndarray) -> np.ndarray:
     """[v_k]x for (K,3) -> (K,3,3)."""
-    return (v @ _SKEW_MAP).reshape(-1, 3, 3)
+    return (v @ SKEW9).reshape(-1, 3, 3)
 
 
 def _half_coefficients(t2: float) -> tuple[float, ...]:
@@ -288,7 +286,7 @@ def _exp_jr_batch(r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     n = r.shape[0]
     basis = np.empty((n, 3, 3, 3))                              # [I, K, r r^T] per row
     basis[:, 0] = _I3
-    np.matmul(r, _SKEW_MAP, out=basis[:, 1].reshape(n, 9))
+    np.matmul(r, SKEW9, out=basis[:, 1].reshape(n, 9))
     np.multiply(r[:, :, None], r[:, None, :], out=basis[:, 2])
     t2 = basis[:, 2].reshape(n, 9)[:, ::4].sum(axis=1)          # trace of r r^T = |r|^2
     coef = np.array([_half_coefficients(x) for x in t2.tolist()]).reshape(n, 2, 3)

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import EstimatorError
-from ..geometry.so3 import exp_so3, jr_inv, log_so3, normalize_rotation, skew
+from ..geometry.so3 import exp_and_jr_batch, exp_so3, jr_inv, log_so3, normalize_rotation, skew
 from .imu import _exp_jr3, _skew3  # fast single-vector Exp/J_r and [v]x (tested against geometry)
 
 log = logging.getLogger(__name__)
@@ -110,29 +110,13 @@ class KeyframeState:
         return out
 
 
-def _exp_jr_batch(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(Exp(r), J_r(r)) for (n,3) rotation vectors, sharing [r]x and [r]x^2; same formulas as
-    geometry.exp_so3 / jr (Rodrigues; Taylor series of (t - sin t)/t^3 below 0.05 rad)."""
-    t2 = np.einsum("ni,ni->n", r, r)
-    t = np.sqrt(t2)
-    A = np.sinc(t / np.pi)
-    B = 0.5 * np.sinc(t / (2.0 * np.pi)) ** 2
-    small = t < 0.05
-    ts = np.where(small, 1.0, t)
-    C = np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (ts - np.sin(ts)) / (ts * ts * ts))
-    K = skew(r)
-    K2 = K @ K
-    BK = B[:, None, None] * K
-    return _I3 + A[:, None, None] * K + B[:, None, None] * K2, _I3 - BK + C[:, None, None] * K2
-
-
 def _step_matrices(dR: np.ndarray, w: np.ndarray, a: np.ndarray, dt: np.ndarray, Ew: np.ndarray,
                    Jw: np.ndarray):
     """Per-sample quantities for n steps at the prefix rotations dR (n,3,3), with Exp(w dt) and
     J_r(w dt) given: returns (dR E a dt (n,3), F (n,15,15), G (n,15,12)); F, G are eq. (7) of the
     filter (imu.py) restricted to [r, p, v, b_g, b_a] with R = dR."""
     n = w.shape[0]
-    Eh, Jh = _exp_jr_batch(0.5 * w * dt[:, None])
+    Eh, Jh = exp_and_jr_batch(0.5 * w * dt[:, None])
     RE = dR @ Eh
     dtm = dt[:, None, None]
     Ka = skew(a)
@@ -281,7 +265,7 @@ class Preintegration:
         w = g - self.b_g_lin
         ab = a - self.b_a_lin
         # 1. rotation chain: prefix rotations dR_k before each step (associative scan)
-        Ew, Jw = _exp_jr_batch(w * dt[:, None])
+        Ew, Jw = exp_and_jr_batch(w * dt[:, None])
         dRs = np.empty((n + 1, 3, 3))
         dRs[0] = self._dR
         dRs[1:] = self._dR @ _prefix_products(Ew)

@@ -41,119 +41,13 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from ..errors import EstimatorError
-from ..geometry.so3 import SERIES_ANGLE, exp_so3, jr_inv_single, log_so3, log_so3_single
+from ..geometry.so3 import SKEW9, exp_and_jr_batch, exp_so3, jr_inv_batch, jr_inv_single, log_so3_batch, log_so3_single
 
 __all__ = ["reprojection_factor", "huber_weights", "huber_cost", "sqrt_information",
            "PosePrior", "LinearPrior", "inv3_batch", "ReprojectionTerms", "ImuEdges",
-           "imu_edges_linearize", "imu_edges_jacobian", "reprojection_sorted", "exp_so3_batch", "log_so3_batch",
-           "jr_batch", "jr_inv_batch", "exp_and_jr_batch"]
+           "imu_edges_linearize", "imu_edges_jacobian", "reprojection_sorted"]
 
 _MIN_Z = 1e-9
-
-
-# --------------------------------------------------------------------------------------------
-# SO(3) for small batches (K keyframes, E edges): geometry.so3's formulas with fewer temporaries
-# (NumPy call overhead dominates at these sizes). I + a [r]x + b [r]x^2 with [r]x^2 = r r^T - |r|^2 I
-# (as geometry.so3's single-element forms); the coefficients' Taylor series below SERIES_ANGLE.
-# --------------------------------------------------------------------------------------------
-
-_SKEW9 = np.zeros((3, 9))                     # r @ _SKEW9 = [r]x flattened (row-major)
-_SKEW9[2, 1], _SKEW9[1, 2], _SKEW9[0, 5] = -1.0, 1.0, -1.0
-_SKEW9[2, 3], _SKEW9[1, 6], _SKEW9[0, 7] = 1.0, -1.0, 1.0
-_EYE9 = np.eye(3).reshape(9)
-
-
-def _poly_batch(r: np.ndarray, t2: np.ndarray, a, b: np.ndarray) -> np.ndarray:
-    """I + a [r]x + b [r]x^2 for r (n, 3) with t2 = |r|^2; a scalar or (n,), b (n,) -> (n, 3, 3)."""
-    n = r.shape[0]
-    outer = (r[:, :, None] * r[:, None, :]).reshape(n, 9) - t2[:, None] * _EYE9
-    a = a[:, None] if np.ndim(a) else a
-    return (_EYE9 + a * (r @ _SKEW9) + b[:, None] * outer).reshape(n, 3, 3)
-
-
-def _series_AB(t2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """sin t / t and (1 - cos t) / t^2 by their Taylor series (t < SERIES_ANGLE: the first omitted
-    terms, t^8/9! and t^8/10!, are below 1.1e-16)."""
-    A = 1.0 - t2 / 6.0 + t2 * t2 / 120.0 - t2 * t2 * t2 / 5040.0
-    B = 0.5 - t2 / 24.0 + t2 * t2 / 720.0 - t2 * t2 * t2 / 40320.0
-    return A, B
-
-
-def _exact_AB(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    h = np.sinc(t / (2.0 * np.pi))
-    return np.sinc(t / np.pi), 0.5 * h * h
-
-
-def _series_C(t2: np.ndarray) -> np.ndarray:
-    return 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0 - t2 * t2 * t2 / 362880.0
-
-
-def _series_D(t2: np.ndarray) -> np.ndarray:
-    return 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2 * t2 * t2 / 1209600.0
-
-
-_SERIES_T2 = SERIES_ANGLE * SERIES_ANGLE
-
-
-def exp_so3_batch(r: np.ndarray) -> np.ndarray:
-    """geometry.so3.exp_so3 for r (n, 3) (rad): I + A [r]x + B [r]x^2, A = sin t/t, B = (1 - cos t)/t^2."""
-    t2 = np.einsum("ni,ni->n", r, r)
-    A, B = _series_AB(t2) if np.all(t2 < _SERIES_T2) else _exact_AB(np.sqrt(t2))
-    return _poly_batch(r, t2, A, B)
-
-
-def exp_and_jr_batch(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(exp_so3_batch(r), jr_batch(r)) sharing |r|^2, [r]x and [r]x^2 (the IMU bias-correction
-    rotation: Exp(J_R_bg dbg) and its right Jacobian)."""
-    n = r.shape[0]
-    t2 = np.einsum("ni,ni->n", r, r)
-    if not np.all(t2 < _SERIES_T2):
-        return exp_so3_batch(r), jr_batch(r)
-    A, B = _series_AB(t2)
-    K = r @ _SKEW9
-    K2 = (r[:, :, None] * r[:, None, :]).reshape(n, 9) - t2[:, None] * _EYE9
-    return ((_EYE9 + A[:, None] * K + B[:, None] * K2).reshape(n, 3, 3),
-            (_EYE9 - B[:, None] * K + _series_C(t2)[:, None] * K2).reshape(n, 3, 3))
-
-
-def jr_batch(r: np.ndarray) -> np.ndarray:
-    """geometry.so3.jr for r (n, 3): I - B [r]x + C [r]x^2, C = (t - sin t)/t^3."""
-    t2 = np.einsum("ni,ni->n", r, r)
-    if np.all(t2 < _SERIES_T2):
-        return _poly_batch(r, t2, -_series_AB(t2)[1], _series_C(t2))
-    t = np.sqrt(t2)
-    small = t < SERIES_ANGLE
-    ts = np.where(small, 1.0, t)
-    C = np.where(small, _series_C(t2), (ts - np.sin(ts)) / (ts * ts * ts))
-    return _poly_batch(r, t2, -_exact_AB(t)[1], C)
-
-
-def jr_inv_batch(r: np.ndarray) -> np.ndarray:
-    """geometry.so3.jr_inv (R2LIVE eq. 23) for r (n, 3): I + 1/2 [r]x + D [r]x^2,
-    D = 1/t^2 - (1 + cos t)/(2 t sin t)."""
-    t2 = np.einsum("ni,ni->n", r, r)
-    if np.all(t2 < _SERIES_T2):
-        return _poly_batch(r, t2, 0.5, _series_D(t2))
-    t = np.sqrt(t2)
-    small = t < SERIES_ANGLE
-    ts = np.where(small, 1.0, t)
-    D = np.where(small, _series_D(t2), 1.0 / (ts * ts) - 1.0 / (2.0 * ts * np.tan(0.5 * ts)))
-    return _poly_batch(r, t2, 0.5, D)
-
-
-def log_so3_batch(R: np.ndarray) -> np.ndarray:
-    """geometry.so3.log_so3 for R (n, 3, 3): its antisymmetric route r = t / sin t vee(R) when every
-    angle is at most pi/2 (the window's residual rotations), geometry.so3.log_so3 otherwise."""
-    n = R.shape[0]
-    Rf = R.reshape(n, 9)
-    c = 0.5 * (Rf[:, 0] + Rf[:, 4] + Rf[:, 8] - 1.0)
-    if np.any(c < 0.0) or not np.all(np.isfinite(c)):
-        return log_so3(R)
-    w = 0.5 * (Rf[:, [7, 2, 3]] - Rf[:, [5, 6, 1]])               # vee(R) = sin(t) axis
-    s = np.sqrt(np.einsum("ni,ni->n", w, w))
-    t = np.arctan2(s, c)
-    zero = s == 0.0
-    return (np.where(zero, 1.0, t / np.where(zero, 1.0, s)))[:, None] * w
 
 
 def inv3_batch(M: np.ndarray) -> np.ndarray:
@@ -338,7 +232,7 @@ def imu_edges_jacobian(E: "ImuEdges", Ri, pi, vi, bgi, bai, Rj, pj, vj, bgj, baj
     J[:, 0:3, 0:3] = -Jinv @ np.transpose(Rj, (0, 2, 1)) @ Ri
     J[:, 0:3, 9:12] = -Jinv @ np.transpose(M, (0, 2, 1)) @ Jr_phi @ E.J_R_bg
     J[:, 0:3, 15:18] = Jinv
-    sk = (u @ _SKEW9).reshape(n, 2, 3, 3)                              # [u_p]x, [u_v]x
+    sk = (u @ SKEW9).reshape(n, 2, 3, 3)                              # [u_p]x, [u_v]x
     J[:, 3:6, 0:3], J[:, 6:9, 0:3] = sk[:, 0], sk[:, 1]
     nRt = -Rt
     J[:, 3:6, 3:6] = J[:, 6:9, 6:9] = nRt

@@ -29,7 +29,7 @@ and |r|^2 of a keyframe, of the pose priors, the IMU edges and the linear priors
 [J | r]; B's pose rows by one flat scatter of the per-observation blocks; the state-landmark block
 B is kept compact (only its non-zero rows: keyframe poses and globals, `System.Bc`; `System.B`
 expands it on demand); the SO(3) maps of the small batches (K keyframes, E edges) by
-window_factors' lean forms (`exp_so3_batch`, ...) and of single rotations by geometry.so3's
+geometry.so3's lean batched forms (`exp_so3_batch`, ...) and of single rotations by geometry.so3's
 single-element forms; the IMU Jacobians from a per-solve template of their constant blocks;
 flat-index scatter-adds instead of np.ix_; a Cholesky solve without index gathers when every
 variable moves; covariances by potrf + potri. Same maths as before to round-off (1e-10 relative,
@@ -44,10 +44,11 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse
 
-from ..geometry.so3 import exp_so3_single, normalize_rotation, normalize_rotation_near
+from ..geometry.so3 import (exp_so3_batch, exp_so3_single, jr_inv_batch, log_so3_batch, normalize_rotation,
+                            normalize_rotation_near)
 from .preintegration import KeyframeState
-from .window_factors import (ImuEdges, LinearPrior, exp_so3_batch, huber_cost, huber_weights, imu_edges_jacobian,
-                             inv3_batch, jr_inv_batch, log_so3_batch, reprojection_sorted)
+from .window_factors import (ImuEdges, LinearPrior, huber_cost, huber_weights, imu_edges_jacobian, inv3_batch,
+                             reprojection_sorted)
 
 log = logging.getLogger(__name__)
 
