@@ -1,9 +1,9 @@
 """nuScenes HDL-32E keyframes (issue 4): scan-to-map registration accuracy against the reference
 poses, with and without in-sweep motion compensation, and a check of the reference itself.
 
-    python3 benchmarks/bench_nuscenes.py [--reference nuscenes|road-corrected] [--ground-check]
-        [--deskew none|end|start|mid] [--velocity reference|estimated] [--twist-scale 1]
-        [--knn 5] [--plane-max-dist 0.1] [--per-frame]
+    python3 benchmarks/bench_nuscenes.py [--reference nuscenes|road-corrected|corrected-zrp|corrected-6dof]
+        [--ground-check] [--reference-check] [--deskew none|end|start|mid]
+        [--velocity reference|estimated] [--twist-scale 1] [--knn 5] [--plane-max-dist 0.1] [--per-frame]
 
 Data: ../shared/data/nuscenes_lidar_keyframes_0_19 (20 keyframes at 2 Hz, reference poses of the
 LiDAR relative to scan 0, no per-point time, no IMU).
@@ -23,10 +23,23 @@ scan measures (the LiDAR stays ~1.83 m above the road). `--reference road-correc
 against the reference with road-consistent heights (frames reached by clean road fits only).
 The road-plane helpers live in tests/test_map_nuscenes.py (one definition for test and benchmark).
 
+`--reference corrected-zrp | corrected-6dof` evaluates against a 3-D-consistent reference for all
+20 frames computed with Open3D, independent of our kernels (tests/test_map_nuscenes.py
+`corrected_poses`, ~20-50 s each): zrp corrects only z, roll and pitch in the level frame of the
+nuScenes trajectory (x, y, yaw kept), 6dof is Open3D multiway registration (ICP edges i -> i+1..i+3,
+pose graph). `--reference-check` compares nuScenes, zrp and 6dof without any r2live_ti
+registration: how far each frame moves (level frame: x, y, yaw vs z, roll, pitch), the road-height
+mismatch and road-normal change on the clean steps, and the point-to-plane residual (Open3D nearest
+neighbours, planar targets, 0.3 m gate) between scans 1-3 apart (the pairs both corrections use)
+and 4-6 apart (held out: used by neither).
+
 Findings (2-core machine, Dec 2026; details in the test module's docstring): the 2-11 cm height
 offset is the reference's (nuScenes ego z is always 0; the reference climbs 1.4-6 cm per keyframe
 away from the road); not deskew (the clouds are already motion-compensated: any deskew raises the
-residual), not the plane fit (knn, plane_max_dist leave the offset at -7 cm).
+residual), not the plane fit (knn, plane_max_dist leave the offset at -7 cm). With the Open3D
+reference (`--reference-check`): the data also moves nuScenes x / y by up to 5 / 9 cm and yaw by up
+to 0.27 deg (6dof), and the held-out residual drops from 7.6 cm (nuScenes) to 2.4 (zrp) and 1.5 cm
+(6dof), so the horizontal offsets are in the reference too, not only its height.
 
 Prints markdown tables (median / p95 / max, fraction within 5 cm and 0.2 deg). Benchmarks only.
 """
@@ -49,7 +62,8 @@ from r2live_ti.map import VoxelMap  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 # one definition of the road-plane check, shared with the test that asserts it
-from test_map_nuscenes import (clean_step, height_mismatch, register, road_corrected_poses,  # noqa: E402
+from test_map_nuscenes import (CORRECTED_VARIANTS, clean_step, corrected_poses, height_mismatch,  # noqa: E402
+                               level_frame_moves, level_rotation, o3d_clouds, register, road_corrected_poses,
                                road_plane)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes_lidar_keyframes_0_19"
@@ -137,6 +151,8 @@ def run(args) -> np.ndarray:
     n_frames = N_SCANS
     if args.reference == "road-corrected":
         poses, n_frames = road_corrected_poses(poses, [road_plane(r[0]) for r in raw])
+    elif args.reference.startswith("corrected-"):
+        poses = list(corrected_poses(args.reference.removeprefix("corrected-")))
     target = {"end": SWEEP_S, "start": 0.0, "mid": 0.5 * SWEEP_S}.get(args.deskew)
 
     def ref_twist(i):
@@ -242,6 +258,68 @@ def ground_check() -> None:
           "(the reference climbs away from the road)")
 
 
+def pair_residuals_m(poses, min_gap: int, max_gap: int, gate_m: float = 0.3) -> np.ndarray:
+    """|point-to-plane distance| (m) of every scan's Open3D points to the planar points of the scans
+    min_gap..max_gap away (nearest neighbour within gate_m), at `poses`."""
+    import open3d as o3d
+    clouds, planar, index = o3d_clouds()
+    out = []
+    for i in range(N_SCANS):
+        for j in range(N_SCANS):
+            if not min_gap <= abs(i - j) <= max_gap:
+                continue
+            (Ri, pi), (Rj, pj) = poses[i], poses[j]
+            x = np.asarray(clouds[i].points) @ Ri.T + pi
+            nearest, d2 = index[j].knn_search(o3d.core.Tensor((x - pj) @ Rj), 1)
+            nearest, d2 = nearest.numpy()[:, 0], d2.numpy()[:, 0]
+            keep = (d2 < gate_m ** 2) & planar[j][nearest]
+            q = np.asarray(clouds[j].points)[nearest[keep]] @ Rj.T + pj
+            n = np.asarray(clouds[j].normals)[nearest[keep]] @ Rj.T
+            out.append(np.abs(np.einsum("ij,ij->i", n, x[keep] - q)))
+    return np.concatenate(out)
+
+
+def reference_check() -> None:
+    """nuScenes vs the Open3D references (zrp, 6dof), no r2live_ti registration involved."""
+    ref = [read_pose(i) for i in range(N_SCANS)]
+    planes = [road_plane(load_scan(i)[0]) for i in range(N_SCANS)]
+    h_med = float(np.median([pl[1] for pl in planes]))
+    clean = [k for k in range(N_SCANS - 1) if clean_step(planes[k], planes[k + 1], h_med)]
+    sets = {"nuscenes": ref}
+    for v in CORRECTED_VARIANTS:
+        t0 = time.perf_counter()
+        sets[v] = list(corrected_poses(v))
+        print(f"corrected-{v}: {time.perf_counter() - t0:.1f} s")
+    for v in CORRECTED_VARIANTS:
+        m = level_frame_moves(sets[v], ref)
+        print(f"\n### corrected-{v} minus nuScenes, level frame (x, y, z cm; yaw, roll/pitch deg)\n")
+        print("| i | x | y | z | yaw (rot z) | rot x | rot y |")
+        print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        for i, r in enumerate(m):
+            print(f"| {i} | {r[0] * 100:+.1f} | {r[1] * 100:+.1f} | {r[2] * 100:+.1f} | {r[5]:+.3f} | {r[3]:+.3f} | {r[4]:+.3f} |")
+        a = np.abs(m)
+        print(f"\nmax |x, y| {a[:, :2].max() * 100:.1f} cm, max |yaw| {a[:, 5].max():.3f} deg; "
+              f"max |z| {a[:, 2].max() * 100:.1f} cm, max |roll/pitch| {a[:, 3:5].max():.3f} deg")
+    dz = level_frame_moves(sets["6dof"], ref)[:, 2] - level_frame_moves(sets["zrp"], ref)[:, 2]
+    print(f"\nz of 6dof minus z of zrp: max |.| {np.abs(dz).max() * 100:.1f} cm")
+    print("\n### Evidence not used by the corrections\n")
+    print("| reference | clean-step height mismatch median / max (cm) | road-normal step median / max (deg) |"
+          " road-normal spread, level frame (rms deg) | residual, pairs 1-3 apart: median (cm) |"
+          " held out, pairs 4-6 apart: median (cm), count |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    R_L0 = level_rotation(ref)
+    flat = [k for k in range(N_SCANS) if any(k in (c, c + 1) for c in clean)]
+    for name, poses in sets.items():
+        mism = np.abs([height_mismatch(poses[k], poses[k + 1], planes[k], planes[k + 1]) for k in clean])
+        step = np.rad2deg([np.arccos(np.clip((poses[k][0] @ planes[k][0]) @ (poses[k + 1][0] @ planes[k + 1][0]),
+                                             -1.0, 1.0)) for k in clean])
+        normals = np.array([R_L0 @ poses[k][0] @ planes[k][0] for k in flat])
+        spread = np.rad2deg(np.sqrt(np.mean(np.sum((normals - normals.mean(axis=0)) ** 2, axis=1))))
+        near, far = pair_residuals_m(poses, 1, 3), pair_residuals_m(poses, 4, 6)
+        print(f"| {name} | {np.median(mism) * 100:.2f} / {mism.max() * 100:.2f} | {np.median(step):.3f} / "
+              f"{step.max():.3f} | {spread:.3f} | {np.median(near) * 100:.2f} | {np.median(far) * 100:.2f}, {len(far)} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--deskew", choices=("none", "end", "start", "mid"), default="none")
@@ -252,15 +330,21 @@ def main() -> None:
                     help="multiply the deskew twist (-1 checks the sign, 0 = no motion)")
     ap.add_argument("--ground-check", action="store_true")
     ap.add_argument("--per-frame", action="store_true", help="print each frame's error components")
-    ap.add_argument("--reference", choices=("nuscenes", "road-corrected"), default="nuscenes",
+    ap.add_argument("--reference", choices=("nuscenes", "road-corrected", "corrected-zrp", "corrected-6dof"),
+                    default="nuscenes",
                     help="road-corrected: the reference height made consistent with the road planes "
-                         "(frames reached by clean road fits only)")
+                         "(frames reached by clean road fits only); corrected-zrp / corrected-6dof: the "
+                         "Open3D 3-D-consistent reference (all frames)")
+    ap.add_argument("--reference-check", action="store_true",
+                    help="compare nuScenes and the Open3D references without our registration")
     ap.add_argument("--arch", default="cpu")
     args = ap.parse_args()
     if not (DATA / "clouds" / "0.pcd").is_file():
         sys.exit(f"nuScenes keyframes not found at {DATA}")
     if args.ground_check:
         ground_check()
+    if args.reference_check:
+        reference_check()
     runtime.init(args.arch)
     t0 = time.perf_counter()
     e = run(args)
