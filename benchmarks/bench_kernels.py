@@ -8,6 +8,7 @@ Prints a markdown table of ms per call (median / p95 after warm-up) and the spee
     python3 benchmarks/bench_kernels.py [--arch cpu|cuda|vulkan] [--sizes 5000 20000 100000]
                                         [--reps 20] [--threads N] [--write docs/benchmarks_kernels.md]
                                         [--real RECORDING.mcap [--real-s 20] [--real-points 20000]]
+                                        [--matrix-pool]
 
 The scene is a deterministic synthetic room (tilted walls, 0.3 mm..3 mm noise): a 300k-point map
 (0.5 m voxels, 20 points each) and query scans drawn from the same surfaces at a pose 2 cm / 1 deg
@@ -18,6 +19,11 @@ off the truth. Timings vary +-30 % on shared machines; the load average is print
 without downsampling and, after the estimator's update and before its map insert, the fused pass
 over `--real-points` of its points is timed at the updated pose against the estimator's map
 (parity: the NumPy reference on a copy of that map).
+
+`--matrix-pool` adds a row for the fused pass against the same map built with its point pool as
+(C*N, 3) f32 instead of the map's (C*N,) f32 3-vectors (the layout kernels/voxel_hash.py's kNN
+loop is fastest with); the row's reference column is the map's own pool, parity = bitwise
+identical sums.
 """
 from __future__ import annotations
 
@@ -106,7 +112,7 @@ def bench_size(n, maps, cfg, rng, reps, lu, ti):
     from r2live_ti.map.reference import plane_fit
     from r2live_ti.map.voxel_map import unpack_result
 
-    tmap, nmap = maps
+    tmap, nmap = maps[:2]
     lines = []
     ref_reps = max(3, reps // 4)
     # 1. insert n points into a fresh map
@@ -164,6 +170,12 @@ def bench_size(n, maps, cfg, rng, reps, lu, ti):
     err = max(np.abs(a.A - b.A).max() / np.abs(b.A).max(), np.abs(a.b - b.b).max() / np.abs(b.b).max())
     par = f"count {'=' if a.n_inliers == b.n_inliers else '!='}, A/b rel {err:.1e}"
     lines.append(row("fused pass", n, t_ti, t_np, "NumPy ref", par))
+    if len(maps) > 2:  # --matrix-pool: the same map with its pool as (C*N, 3) f32
+        t_v = timeit(lambda: maps[2].lidar_normal_equations(scan, R, p), reps)
+        c = maps[2].lidar_normal_equations(scan, R, p)
+        same = c.n_inliers == a.n_inliers and np.array_equal(c.A, a.A) and np.array_equal(c.b, a.b)
+        lines.append(row("fused pass, (C*N,3) pool", n, t_v, t_ti, "3-vector pool",
+                         "identical" if same else "DIFFERENT"))
     # 5. the reduction alone
     H, e, w = rng.normal(size=(n, 6)), rng.normal(size=n) * 0.05, rng.uniform(100, 2500, n)
     n_chunks = min(256, max(1, -(-n // 32)))
@@ -255,6 +267,9 @@ def main(argv=None) -> int:
                     help="also time the fused pass on a real scan of this recording against the estimator's map")
     ap.add_argument("--real-s", type=float, default=20.0, help="seconds of the recording the estimator runs first")
     ap.add_argument("--real-points", type=int, default=20000, help="points of the real scan passed")
+    ap.add_argument("--matrix-pool", action="store_true",
+                    help="also time the fused pass with the map's point pool as (C*N, 3) f32 "
+                         "instead of its (C*N,) 3-vectors (kernels/voxel_hash.py nd_pool)")
     args = ap.parse_args(argv)
     used = runtime.init(args.arch, cpu_max_num_threads=args.threads or None)
     import taichi as ti
@@ -266,6 +281,10 @@ def main(argv=None) -> int:
     cfg = replace(Config(), map={"capacity_voxels": 200_000})
     cloud = room(rng, args.map_points)
     maps = (VoxelMap(cfg.map, cfg.lidar, backend="taichi"), VoxelMap(cfg.map, cfg.lidar, backend="numpy"))
+    if args.matrix_pool:
+        vmap = VoxelMap(cfg.map, cfg.lidar, backend="taichi")
+        vmap._impl._ppts = ti.ndarray(ti.f32, (vmap._impl._ppts.shape[0], 3))  # before any insert
+        maps += (vmap,)
     for m in maps:
         m.insert(cloud, np.zeros(3))
     threads = f"{args.threads} threads" if args.threads else f"{os.cpu_count()} CPUs"

@@ -5,11 +5,13 @@ One kernel launch per ESIKF iteration (`lidar_pass`). Per point p_I (IMU frame, 
 2. K nearest map points over the point's voxel and its neighbours (voxel_hash.knn_topk; with 7
    voxels the neighbourhood's pool indices are resolved once per run of points in the same voxel,
    knn7_cached, same result); reject when fewer than K are found within max_knn_dist_m;
-3. plane fit in closed form: centroid c and covariance (1/K) sum (q - c)(q - c)^T, eigenvalues
-   by the trigonometric method and the smallest eigenvector from cross products of the rows of
-   (C - lambda_min I), all f64 (no ti.sym_eig, which returned a wrong vector on a near-collinear
-   patch); reject collinear (lambda_mid < min_eig_ratio lambda_max) and non-planar patches
-   (lambda_min > max_eig_ratio lambda_mid, or a neighbour farther than plane_max_dist_m);
+3. plane fit in closed form: centroid c and covariance (1/K) sum (q - c)(q - c)^T, the smallest
+   eigenvalue by Halley's iteration on the characteristic polynomial (no acos/cos: ~10 % of the
+   pass), the other two from the deflated quadratic, and the smallest eigenvector from cross
+   products of the rows of (C - lambda_min I), all f64 (no ti.sym_eig, which returned a wrong
+   vector on a near-collinear patch); reject collinear (lambda_mid < min_eig_ratio lambda_max)
+   and non-planar patches (lambda_min > max_eig_ratio lambda_mid, or a neighbour farther than
+   plane_max_dist_m);
 4. residual eq. (12): e = n^T (p_G - c), i.e. e = n . p_G + d with d = -n . c; the normal is
    oriented towards p_GI; reject |e| > max_residual_m;
 5. weight w = 1/sigma^2, eq. (15): sigma^2 = F_p Sigma_n F_p^T with F_p = n^T R_GI and
@@ -26,12 +28,10 @@ One kernel launch per ESIKF iteration (`lidar_pass`). Per point p_I (IMU frame, 
 The chunking depends only on the number of points, so results are bitwise repeatable.
 Taichi types a bare float literal as the default f32: every inexact literal here is ti.f64(...).
 """
-import math
-
 import taichi as ti
 
 from .voxel_hash import (OFFSETS_7, box_gap2, find_voxel, knn_topk, merge_pool_voxel, nd_f32_2, nd_f32_3,
-                         nd_f64_1, nd_f64_2, nd_i32_1, nd_i32_2)
+                         nd_f64_1, nd_f64_2, nd_i32_1, nd_i32_2, nd_pool, pool_row)
 
 # layout of the parameter array prm (f64)
 P_R, P_T, P_O = 0, 9, 12            # R_GI row-major (9), p_GI (3), LiDAR origin in I (3)
@@ -56,69 +56,107 @@ IO_RES = PRM_LEN
 IO_DBG = PRM_LEN + NSLOT
 
 TRI = tuple((i, j) for i in range(6) for j in range(i, 6))
-_TWO_PI_3 = 2.0 * math.pi / 3.0
+HALLEY_MAX_IT = 64   # bound of the smallest-eigenvalue iteration (sym3_smallest_eig)
+HALLEY_TOL = 1e-6    # its relative step tolerance (cubic convergence: ~1e-18 left)
+
+
+@ti.func
+def cubic_smallest_root(a: ti.f64, b: ti.f64, c: ti.f64) -> ti.f64:
+    """Smallest root of x^3 - a x^2 + b x - c with real roots >= 0: Halley's iteration from 0
+    (see sym3_smallest_eig)."""
+    x = ti.f64(0.0)
+    for _ in range(HALLEY_MAX_IT):
+        px = ((x - a) * x + b) * x - c
+        dp = (3.0 * x - 2.0 * a) * x + b
+        if dp <= 0.0:
+            break
+        dx = 2.0 * px * dp / (2.0 * dp * dp - px * (6.0 * x - 2.0 * a))
+        x -= dx
+        if ti.abs(dx) <= ti.f64(HALLEY_TOL) * ti.abs(x):
+            break
+    return x
 
 
 @ti.func
 def sym3_smallest_eig(c00: ti.f64, c01: ti.f64, c02: ti.f64, c11: ti.f64, c12: ti.f64, c22: ti.f64):
-    """Eigenvalues (ascending) of a symmetric 3x3 matrix and the unit eigenvector of the smallest.
+    """Eigenvalues (ascending) of a symmetric positive semi-definite 3x3 matrix (a patch
+    covariance) and the unit eigenvector of the smallest, f64, without trigonometric functions.
 
-    Trigonometric closed form (f64); ok = 0 when the eigenvector cannot be formed (all eigenvalues
-    equal, or a zero matrix)."""
-    q = (c00 + c11 + c22) / 3.0
-    b00, b11, b22 = c00 - q, c11 - q, c22 - q
-    p1 = c01 * c01 + c02 * c02 + c12 * c12
-    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
-    p = ti.sqrt(p2 / 6.0)
-    lam0, lam1, lam2 = q, q, q
+    1. The characteristic polynomial p(x) = x^3 - a x^2 + b x - c (a = trace, b = sum of the
+       principal 2x2 minors, c = det) has the real roots lam0 <= lam1 <= lam2, all >= 0. On
+       [0, lam0) p < 0, p' > 0 and p'' < 0 (lam0 <= a/3, the inflection point), so Halley's
+       iteration from x = 0 climbs to lam0; it converges cubically for a simple root: 2-4 steps
+       on planar patches (lam0 << lam1). It stops when a step is below HALLEY_TOL * x (the error
+       left is then ~HALLEY_TOL^3 relative) or when p' <= 0 (a zero matrix, or a multiple
+       smallest root, which the caller rejects as degenerate or not planar); HALLEY_MAX_IT bounds
+       the linear convergence to a triple root.
+    2. lam1, lam2 are the roots of the deflated quadratic x^2 - s x + r with s = a - lam0 and
+       r = b - lam0 s (lam2 from the stable sign, lam1 = r / lam2).
+    3. The eigenvector is the largest of the cross products of two rows of (C - lam0 I).
+
+    ok = 0 when no eigenvector can be formed (all cross products zero: a zero matrix, exactly
+    collinear points). Accuracy against np.linalg.eigh: ~1e-15 of lam2 for simple roots
+    (17k real and 16k synthetic accepted patches; tests/test_lidar_update_kernel.py); a multiple
+    root is as accurate as the polynomial allows: ~sqrt(eps) for lam1 = lam2 (a disc),
+    ~cbrt(eps) for a triple root (an isotropic patch, rejected as not planar)."""
+    a = c00 + c11 + c22
+    b = c00 * c11 - c01 * c01 + c00 * c22 - c02 * c02 + c11 * c22 - c12 * c12
+    c = c00 * (c11 * c22 - c12 * c12) - c01 * (c01 * c22 - c12 * c02) + c02 * (c01 * c12 - c11 * c02)
+    lam0 = cubic_smallest_root(a, b, c)                               # 1. lam0
+    s = a - lam0                                                      # 2. lam1, lam2
+    r = b - lam0 * s
+    lam2 = 0.5 * (s + ti.sqrt(ti.max(s * s - 4.0 * r, 0.0)))
+    lam2 = ti.max(lam2, lam0)       # clamps keep the order where a triple root's rounding does not
+    lam1 = lam0
+    if lam2 > 0.0:
+        lam1 = ti.min(ti.max(r / lam2, lam0), lam2)
+    r0 = ti.Vector([c00 - lam0, c01, c02], ti.f64)                    # 3. eigenvector
+    r1 = ti.Vector([c01, c11 - lam0, c12], ti.f64)
+    r2 = ti.Vector([c02, c12, c22 - lam0], ti.f64)
+    v01, v02, v12 = r0.cross(r1), r0.cross(r2), r1.cross(r2)
+    n01, n02, n12 = v01.dot(v01), v02.dot(v02), v12.dot(v12)
+    v, nv = v01, n01
+    if n02 > nv:
+        v, nv = v02, n02
+    if n12 > nv:
+        v, nv = v12, n12
     n = ti.Vector([0.0, 0.0, 1.0], ti.f64)
     ok = 0
-    if p > ti.f64(1e-300) and p > ti.f64(1e-13) * ti.abs(q):
-        ip = 1.0 / p
-        a00, a11, a22, a01, a02, a12 = b00 * ip, b11 * ip, b22 * ip, c01 * ip, c02 * ip, c12 * ip
-        det = a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
-        r = ti.min(1.0, ti.max(-1.0, 0.5 * det))
-        phi = ti.acos(r) / 3.0
-        lam2 = q + 2.0 * p * ti.cos(phi)
-        lam0 = q + 2.0 * p * ti.cos(phi + ti.f64(_TWO_PI_3))
-        lam1 = 3.0 * q - lam0 - lam2
-        r0 = ti.Vector([c00 - lam0, c01, c02], ti.f64)
-        r1 = ti.Vector([c01, c11 - lam0, c12], ti.f64)
-        r2 = ti.Vector([c02, c12, c22 - lam0], ti.f64)
-        v01, v02, v12 = r0.cross(r1), r0.cross(r2), r1.cross(r2)
-        n01, n02, n12 = v01.dot(v01), v02.dot(v02), v12.dot(v12)
-        v, nv = v01, n01
-        if n02 > nv:
-            v, nv = v02, n02
-        if n12 > nv:
-            v, nv = v12, n12
-        if nv > 0.0:
-            n = v / ti.sqrt(nv)
-            ok = 1
+    if nv > 0.0:
+        n = v / ti.sqrt(nv)
+        ok = 1
     return lam0, lam1, lam2, n, ok
 
 
 @ti.func
 def fit_patch(ppts: ti.template(), bi, K: ti.template()):
-    """Centroid and covariance (1/K) of the K neighbours (pool rows bi), f64."""
+    """Centroid c, covariance (1/K) sum (q - c)(q - c)^T and the centred neighbours (K, 3) of the
+    K neighbours (pool rows bi), f64."""
+    dq = ti.Matrix.zero(ti.f64, K, 3)
+    for r in ti.static(range(K)):
+        q = pool_row(ppts, bi[r])
+        for a in ti.static(range(3)):
+            dq[r, a] = ti.f64(q[a])
     c = ti.Vector([0.0, 0.0, 0.0], ti.f64)
     for r in ti.static(range(K)):
-        c += ti.Vector([ti.f64(ppts[bi[r], 0]), ti.f64(ppts[bi[r], 1]), ti.f64(ppts[bi[r], 2])])
+        c += ti.Vector([dq[r, 0], dq[r, 1], dq[r, 2]])
     c /= K
     cov = ti.Matrix.zero(ti.f64, 3, 3)
     for r in ti.static(range(K)):
-        d = ti.Vector([ti.f64(ppts[bi[r], 0]), ti.f64(ppts[bi[r], 1]), ti.f64(ppts[bi[r], 2])]) - c
+        d = ti.Vector([dq[r, 0], dq[r, 1], dq[r, 2]]) - c
+        for a in ti.static(range(3)):
+            dq[r, a] = d[a]
         cov += d.outer_product(d)
     cov /= K
-    return c, cov
+    return c, cov, dq
 
 
 @ti.func
-def plane_max_dist(ppts: ti.template(), bi, c, n, K: ti.template()) -> ti.f64:
+def plane_max_dist(dq, n, K: ti.template()) -> ti.f64:
+    """Largest |n . (q - c)| over the centred neighbours dq (K, 3)."""
     dmax = ti.f64(0.0)
     for r in ti.static(range(K)):
-        d = ti.Vector([ti.f64(ppts[bi[r], 0]), ti.f64(ppts[bi[r], 1]), ti.f64(ppts[bi[r], 2])]) - c
-        dmax = ti.max(dmax, ti.abs(n.dot(d)))
+        dmax = ti.max(dmax, ti.abs(n[0] * dq[r, 0] + n[1] * dq[r, 1] + n[2] * dq[r, 2]))
     return dmax
 
 
@@ -176,14 +214,14 @@ def point_row(ppts: ti.template(), prm: ti.template(), pI, pG, bd, bi, R, t, o, 
     if bi[K - 1] < 0 or ti.f64(bd[K - 1]) > max_d2:
         reason = 1
     else:
-        c, cov = fit_patch(ppts, bi, K)                                 # 3. plane fit
+        c, cov, dq = fit_patch(ppts, bi, K)                             # 3. plane fit
         lam0, lam1, lam2, nn, ok = sym3_smallest_eig(cov[0, 0], cov[0, 1], cov[0, 2],
                                                      cov[1, 1], cov[1, 2], cov[2, 2])
         if lam2 <= ti.f64(1e-12) or lam1 < prm[P_MINRATIO] * lam2:
             reason = 2
         elif lam0 > prm[P_MAXRATIO] * lam1 or ok == 0:
             reason = 3
-        elif plane_max_dist(ppts, bi, c, nn, K) > prm[P_PLANE]:
+        elif plane_max_dist(dq, nn, K) > prm[P_PLANE]:
             reason = 3
         else:
             if nn.dot(t - c) < 0.0:                                     # orient towards p_GI
@@ -222,7 +260,7 @@ def reduce_partials(partial: ti.template(), out: ti.template(), off: ti.template
 
 
 @ti.kernel
-def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
+def lidar_pass(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_pool,
                points: nd_f32_2, io: nd_f64_1, partial: nd_f64_2,
                tmask: ti.i32, n_slots: ti.i32, n_chunks: ti.i32, chunk: ti.i32,
                K: ti.template(), NB: ti.template(), DEBUG: ti.template()):

@@ -1,11 +1,21 @@
-"""Voxel hash map kernels: open addressing (linear probing) over dense arrays, plus a voxel pool.
+"""Voxel hash map kernels: open addressing (fixed-stride probing) over dense arrays, plus a voxel pool.
 
 Storage (allocated once by its owner, r2live_ti.map.voxel_map.TaichiVoxelMap, as ti.ndarray):
 - table, T slots (a power of two >= 2 x capacity): tab (T, 4) i32 = voxel key (3) and value: the
-  voxel's pool index when live, EMPTY (-1) or TOMB (-2); one 16-byte row per probe;
-- pool, C = capacity voxels: pcount (C,) i32, ppts (C * N, 3) f32 points (voxel p owns rows
-  p * N .. p * N + pcount[p] - 1, in slot order), pkey (C, 3)
-  i32, palive (C,) i32, pmark (C,) i32 (eviction scratch), pfree (C,) i32 stack of free indices;
+  voxel's pool index when live, EMPTY (-1) or TOMB (-2); one 16-byte row per probe. hash_key
+  gives each block of 4 x 4 x 4 voxels 64 consecutive slots (1 KB), the voxel's offset in the
+  block picking the slot, so a voxel's face neighbours mostly share its cache lines (the fused
+  pass resolves 7 voxels per run of points: its CPU -14 % on a synthetic room, -3 % on a real
+  Avia scan, against a hash of the whole key with probing by 1).
+  Collisions probe in steps of PROBE_STEP = 65 slots (odd: every slot is visited), i.e. to the
+  next block's range: a colliding block moves as a whole instead of piling onto its
+  neighbours' slots as linear probing by 1 would (measured at load 0.5, surfaces and filled
+  blobs: 1.5 probes per insert, as the whole-key hash; a lattice of every 4th voxel, which uses
+  one slot in 64 of each block, 17);
+- pool, C = capacity voxels: pcount (C,) i32, ppts the points, (C * N, 3) f32 or (C * N,) f32
+  3-vectors (nd_pool: either layout; voxel p owns rows p * N .. p * N + pcount[p] - 1, in slot
+  order), pkey (C, 3) i32, palive (C,) i32, pmark (C,) i32 (eviction scratch), pfree (C,) i32
+  stack of free indices;
 - ctr (numpy i32, CTR_LEN): the counters below, carried between calls by the owner.
 
 Determinism: the only order-dependent steps (claiming table slots and pool indices, returning
@@ -22,6 +32,8 @@ import taichi as ti
 
 EMPTY = -1
 TOMB = -2
+BLK = 2            # hash blocks of 2^BLK voxels per axis (see the module doc)
+PROBE_STEP = 65    # probe stride: one block (2^(3 BLK) slots) + 1
 
 # counters in ctr (i32 array)
 C_LIVE = 0        # live voxels
@@ -39,6 +51,10 @@ nd_f32_2 = ti.types.ndarray(dtype=ti.f32, ndim=2)
 nd_f32_3 = ti.types.ndarray(dtype=ti.f32, ndim=3)
 nd_f64_1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
 nd_f64_2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
+# The point pool, either layout: (C * N, 3) f32 or (C * N,) f32 3-vectors (ti.Vector.ndarray(3, ti.f32,
+# (C * N,))). The kernels specialise on it; with 3-vectors a row is one index computation and the
+# kNN candidate loop takes two rows per iteration (fused pass CPU -4 to -5 %, same results).
+nd_pool = ti.types.ndarray()
 
 OFFSETS_7 = ((0, 0, 0), (-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1))
 OFFSETS_27 = OFFSETS_7 + tuple((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
@@ -46,12 +62,34 @@ OFFSETS_27 = OFFSETS_7 + tuple((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1)
 
 
 @ti.func
+def pool_row(ppts: ti.template(), i):
+    """Pool row i as an f32 3-vector (either pool layout, see nd_pool)."""
+    v = ti.Vector([0.0, 0.0, 0.0], ti.f32)
+    if ti.static(len(ppts.element_shape()) == 1):
+        v = ppts[i]
+    else:
+        v = ti.Vector([ppts[i, 0], ppts[i, 1], ppts[i, 2]])
+    return v
+
+
+@ti.func
+def pool_set(ppts: ti.template(), i, x: ti.f32, y: ti.f32, z: ti.f32):
+    if ti.static(len(ppts.element_shape()) == 1):
+        ppts[i] = ti.Vector([x, y, z], ti.f32)
+    else:
+        ppts[i, 0], ppts[i, 1], ppts[i, 2] = x, y, z
+
+
+@ti.func
 def hash_key(kx: ti.i32, ky: ti.i32, kz: ti.i32, tmask: ti.i32) -> ti.i32:
-    """Slot of a voxel key in a table of tmask + 1 (a power of two) slots."""
-    h = (ti.cast(kx, ti.u32) * ti.u32(73856093)) ^ (ti.cast(ky, ti.u32) * ti.u32(19349669)) \
-        ^ (ti.cast(kz, ti.u32) * ti.u32(83492791))
+    """Home slot of a voxel key in a table of tmask + 1 (a power of two, >= 64) slots: the hashed
+    block key (kx, ky, kz) >> BLK in the high bits, the voxel's offset in its block in the low."""
+    h = (ti.cast(kx >> BLK, ti.u32) * ti.u32(73856093)) ^ (ti.cast(ky >> BLK, ti.u32) * ti.u32(19349669)) \
+        ^ (ti.cast(kz >> BLK, ti.u32) * ti.u32(83492791))
     h ^= h >> ti.u32(15)
-    return ti.cast(h & ti.cast(tmask, ti.u32), ti.i32)
+    m = (1 << BLK) - 1
+    local = ti.cast(((kx & m) << (2 * BLK)) | ((ky & m) << BLK) | (kz & m), ti.u32)
+    return ti.cast(((h << ti.u32(3 * BLK)) | local) & ti.cast(tmask, ti.u32), ti.i32)
 
 
 @ti.func
@@ -66,7 +104,7 @@ def find_slot(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti.
         if v >= 0 and tab[s, 0] == kx and tab[s, 1] == ky and tab[s, 2] == kz:
             found = s
             break
-        s = (s + 1) & tmask
+        s = (s + PROBE_STEP) & tmask
     return found
 
 
@@ -100,7 +138,7 @@ def claim_slot(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti
             slot = s
             existed = 1
             break
-        s = (s + 1) & tmask
+        s = (s + PROBE_STEP) & tmask
     reused = 0
     if existed == 0 and first_tomb >= 0:
         slot = first_tomb
@@ -110,7 +148,7 @@ def claim_slot(tab: ti.template(), tmask: ti.i32, kx: ti.i32, ky: ti.i32, kz: ti
 
 @ti.kernel
 def insert_batch(tab: nd_i32_2, pcount: nd_i32_1,
-                 ppts: nd_f32_2, pkey: nd_i32_2, palive: nd_i32_1, pfree: nd_i32_1,
+                 ppts: nd_pool, pkey: nd_i32_2, palive: nd_i32_1, pfree: nd_i32_1,
                  bpts: nd_f32_2, bkeys: nd_i32_2, boffs: nd_i32_1, slot_of: nd_i32_1,
                  ctr: nd_i32_1, tmask: ti.i32, n_slots: ti.i32, live_limit: ti.i32, min_d2: ti.f64):
     """Insert points grouped by voxel (bkeys ascending, voxel u owns bpts[boffs[u]:boffs[u+1]]).
@@ -156,14 +194,15 @@ def insert_batch(tab: nd_i32_2, pcount: nd_i32_1,
                     px, py, pz = ti.f64(bpts[i, 0]), ti.f64(bpts[i, 1]), ti.f64(bpts[i, 2])
                     keep = 1
                     for j in range(cnt):
-                        dx = ti.f64(ppts[base + j, 0]) - px
-                        dy = ti.f64(ppts[base + j, 1]) - py
-                        dz = ti.f64(ppts[base + j, 2]) - pz
+                        q = pool_row(ppts, base + j)
+                        dx = ti.f64(q[0]) - px
+                        dy = ti.f64(q[1]) - py
+                        dz = ti.f64(q[2]) - pz
                         if dx * dx + dy * dy + dz * dz < min_d2:
                             keep = 0
                             break
                     if keep == 1:
-                        ppts[base + cnt, 0], ppts[base + cnt, 1], ppts[base + cnt, 2] = bpts[i, 0], bpts[i, 1], bpts[i, 2]
+                        pool_set(ppts, base + cnt, bpts[i, 0], bpts[i, 1], bpts[i, 2])
                         cnt += 1
                         added += 1
             pcount[pi] = cnt
@@ -272,26 +311,50 @@ def box_gap2(qx: ti.f64, qy: ti.f64, qz: ti.f64, kx: ti.i32, ky: ti.i32, kz: ti.
 
 
 @ti.func
+def insert_topk(d2: ti.f32, idx: ti.i32, bd, bi, K: ti.template()):
+    """Insert candidate (d2, idx) into the sorted top-K (bd f32, bi): stable and branchless past
+    the one test against the K-th distance (equal distances keep the earlier candidate)."""
+    if d2 < bd[K - 1]:
+        for r in ti.static(range(K - 1, 0, -1)):
+            up = bd[r - 1] > d2
+            here = bd[r] > d2
+            bd[r] = ti.select(up, bd[r - 1], ti.select(here, d2, bd[r]))
+            bi[r] = ti.select(up, bi[r - 1], ti.select(here, idx, bi[r]))
+        here0 = bd[0] > d2
+        bd[0] = ti.select(here0, d2, bd[0])
+        bi[0] = ti.select(here0, idx, bi[0])
+    return bd, bi
+
+
+@ti.func
 def merge_pool_voxel(pcount: ti.template(), ppts: ti.template(), pi, n_slots: ti.i32,
                      fx: ti.f32, fy: ti.f32, fz: ti.f32, bd, bi, K: ti.template()):
     """Merge the points of pool voxel `pi` into the sorted top-K (bd f32, bi) of the f32 query
-    (fx, fy, fz); returns the new pair. Stable, branchless insertion: equal distances keep order."""
+    (fx, fy, fz), in slot order; returns the new pair. With the 3-vector pool two rows per
+    iteration (with the (C * N, 3) layout that unrolling measured slower, so it keeps one)."""
     base = pi * n_slots
-    for j in range(pcount[pi]):
-        dx = ppts[base + j, 0] - fx
-        dy = ppts[base + j, 1] - fy
-        dz = ppts[base + j, 2] - fz
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 < bd[K - 1]:
-            idx = base + j
-            for r in ti.static(range(K - 1, 0, -1)):
-                up = bd[r - 1] > d2
-                here = bd[r] > d2
-                bd[r] = ti.select(up, bd[r - 1], ti.select(here, d2, bd[r]))
-                bi[r] = ti.select(up, bi[r - 1], ti.select(here, idx, bi[r]))
-            here0 = bd[0] > d2
-            bd[0] = ti.select(here0, d2, bd[0])
-            bi[0] = ti.select(here0, idx, bi[0])
+    cnt = pcount[pi]
+    if ti.static(len(ppts.element_shape()) == 1):
+        for jj in range(cnt >> 1):
+            j = base + 2 * jj
+            qa, qb = ppts[j], ppts[j + 1]
+            ax, ay, az = qa[0] - fx, qa[1] - fy, qa[2] - fz
+            bx, by, bz = qb[0] - fx, qb[1] - fy, qb[2] - fz
+            da = ax * ax + ay * ay + az * az
+            db = bx * bx + by * by + bz * bz
+            bd, bi = insert_topk(da, j, bd, bi, K)
+            bd, bi = insert_topk(db, j + 1, bd, bi, K)
+        if cnt & 1:
+            j = base + cnt - 1
+            q = ppts[j]
+            dx, dy, dz = q[0] - fx, q[1] - fy, q[2] - fz
+            bd, bi = insert_topk(dx * dx + dy * dy + dz * dz, j, bd, bi, K)
+    else:
+        for j in range(base, base + cnt):
+            dx = ppts[j, 0] - fx
+            dy = ppts[j, 1] - fy
+            dz = ppts[j, 2] - fz
+            bd, bi = insert_topk(dx * dx + dy * dy + dz * dz, j, bd, bi, K)
     return bd, bi
 
 
@@ -342,7 +405,7 @@ def knn_topk(tab: ti.template(), pcount: ti.template(), ppts: ti.template(), tma
 
 
 @ti.kernel
-def knn_query(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
+def knn_query(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_pool,
               queries: nd_f32_2, out_d: nd_f64_2, out_p: nd_f32_3, tmask: ti.i32, n_slots: ti.i32,
               voxel_size_m: ti.f64, K: ti.template(), NB: ti.template()):
     """kNN of each query: out_d (M, K) distances (m, inf padded), out_p (M, K, 3) (nan padded)."""
@@ -353,8 +416,9 @@ def knn_query(tab: nd_i32_2, pcount: nd_i32_1, ppts: nd_f32_2,
         for r in ti.static(range(K)):
             if bi[r] >= 0:
                 out_d[i, r] = ti.sqrt(ti.f64(bd[r]))
+                q = pool_row(ppts, bi[r])
                 for a in ti.static(range(3)):
-                    out_p[i, r, a] = ppts[bi[r], a]
+                    out_p[i, r, a] = q[a]
             else:
                 out_d[i, r] = ti.math.inf
                 for a in ti.static(range(3)):

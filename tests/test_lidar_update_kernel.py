@@ -126,6 +126,72 @@ def test_closed_form_plane_fit_vs_eigh(ti_cpu):
     assert np.all(np.linalg.norm(res, axis=1) <= 1e-9 * lam_ref[:, 2] + 1e-15)
 
 
+def _fit(patches):
+    from r2live_ti.kernels.lidar_update import plane_fit_batch
+    patches = np.ascontiguousarray(patches, np.float32)
+    out = np.zeros((len(patches), 10))
+    plane_fit_batch(patches, out)
+    return out
+
+
+def test_plane_fit_degenerate_patches(ti_cpu):
+    """The iterative smallest eigenvalue on the cases where it converges slowly or not at all:
+    an exact plane (lam0 = 0), a disc (lam1 = lam2), an isotropic patch (triple root), exact
+    collinear points (lam0 = lam1 = 0) and coincident points (a near-zero matrix)."""
+    rng = np.random.default_rng(21)
+    ang = np.arange(6) * np.pi / 3
+    disc = np.c_[np.cos(ang), np.sin(ang), np.zeros(6)] * 0.2
+    octa = np.vstack([np.eye(3), -np.eye(3)]) * 0.25
+    flat = np.c_[rng.uniform(-0.3, 0.3, (6, 2)), np.full(6, 0.5)]
+    line = np.c_[rng.uniform(-0.3, 0.3, 6), np.zeros(6), np.zeros(6)]
+    same = np.tile([[12.5, -3.25, 1.75]], (6, 1))
+    R = exp_so3(np.array([0.3, -0.2, 0.5]))
+    cases = np.array([disc + 5.0, octa - 2.0, flat, line, same, disc @ R.T + 20.0])
+    out = _fit(cases)
+    _, lam_ref, n_ref = plane_fit(cases.astype(np.float32))
+    # a root's attainable accuracy from the polynomial: ~eps of the largest when simple, ~sqrt(eps)
+    # for lam1 = lam2 (discs), ~cbrt(eps) for a triple root (isotropic patch)
+    tol = np.array([1e-7, 1e-4, 1e-12, 1e-12, 1e-12, 1e-7])[:, None]
+    scale = np.maximum(lam_ref[:, 2:3], 1e-30)
+    assert np.all(np.abs(out[:, 3:6] - lam_ref) <= tol * scale), np.abs(out[:, 3:6] - lam_ref) / scale
+    assert np.all(np.diff(out[:, 3:6], axis=1) >= 0.0)                      # ascending
+    for i in (0, 2, 5):                                                      # planes: the normal
+        assert out[i, 9] == 1.0
+        assert abs(abs(out[i, 6:9] @ n_ref[i]) - 1.0) < 1e-12
+    np.testing.assert_allclose(np.abs(out[0, 6:9]), [0.0, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(np.abs(out[2, 6:9]), [0.0, 0.0, 1.0], atol=1e-12)
+    assert abs(out[0, 3]) <= 1e-15 and abs(out[2, 3]) <= 1e-15               # exact planes
+    # the pass's tests (point_row): isotropic -> not planar, collinear / coincident -> degenerate
+    prm = Config().map
+    lam0, lam1, lam2 = out[1, 3:6]
+    assert lam1 >= prm.plane_min_eig_ratio * lam2 and lam0 > prm.plane_max_eig_ratio * lam1
+    np.testing.assert_allclose(out[1, 3:6], 0.25 ** 2 / 3, rtol=1e-4)
+    lam0, lam1, lam2 = out[3, 3:6]
+    assert lam2 > 1e-3 and lam1 < prm.plane_min_eig_ratio * lam2
+    assert out[4, 5] <= 1e-12
+
+
+def test_plane_fit_eigenvalues_across_ratios(ti_cpu):
+    """Smallest-to-middle eigenvalue ratios from 1e-8 to 1 (the pass accepts <= 0.3): eigenvalues
+    match eigh to 1e-13 of the largest and the normal matches wherever lam0 is separated."""
+    rng = np.random.default_rng(22)
+    m = 4000
+    ratio = 10.0 ** rng.uniform(-8, 0, m)
+    sd = np.c_[np.full(m, 0.3), rng.uniform(0.1, 0.3, m), np.zeros(m)]
+    sd[:, 2] = np.sqrt(ratio) * sd[:, 1]
+    Q = np.linalg.qr(rng.normal(size=(m, 3, 3)))[0]
+    pts = np.einsum("mij,mkj->mki", Q, rng.normal(size=(m, 8, 3)) * sd[:, None, :])
+    pts = pts + rng.uniform(-30, 30, (m, 1, 3))
+    out = _fit(pts)
+    _, lam_ref, n_ref = plane_fit(pts.astype(np.float32))
+    err = np.abs(out[:, 3:6] - lam_ref) / lam_ref[:, 2:3]
+    assert err.max() <= 1e-13, err.max(axis=0)
+    sep = (lam_ref[:, 1] - lam_ref[:, 0]) > 1e-3 * lam_ref[:, 2]
+    assert sep.sum() > 0.8 * m
+    cosang = np.abs(np.einsum("ij,ij->i", out[sep, 6:9], n_ref[sep]))
+    assert np.all(cosang > 1 - 1e-10), cosang.min()
+
+
 def test_reduction_kernel_vs_numpy(ti_cpu):
     from r2live_ti.kernels.lidar_update import NSLOT, reduce_rows
     from r2live_ti.map.voxel_map import unpack_result

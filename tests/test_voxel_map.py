@@ -309,3 +309,50 @@ def test_insert_grouping_equals_its_definition():
             x, y = a[name], getattr(b, name)
             assert x.dtype == y.dtype and x.shape == y.shape, name
             np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+def test_hash_blocks_lattice_worst_case(ti_cpu):
+    """Every 4th voxel on each axis (negative keys included): all keys share one offset in their
+    hash block, so only 1 slot in 64 is anyone's home slot. Filling the map to its hard limit
+    must still store every voxel (the probe stride visits every slot) and find each again."""
+    cfg = make_cfg(capacity_voxels=1024, voxel_size_m=1.0, insert_min_dist_m=0.0)
+    g = np.arange(-5, 5) * 4
+    keys = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)[:800]
+    pts = (keys + 0.5).astype(np.float32)
+    tmap = VoxelMap(cfg.map, cfg.lidar, backend="taichi")
+    nmap = VoxelMap(cfg.map, cfg.lidar, backend="numpy")
+    assert tmap.insert(pts, np.zeros(3)) == nmap.insert(pts, np.zeros(3)) == len(pts)
+    assert_same_content(tmap, nmap)
+    d, p = tmap.knn(pts, 1)
+    np.testing.assert_array_equal(d[:, 0], 0.0)
+    np.testing.assert_array_equal(p[:, 0], pts)
+    d, p = tmap.knn(pts + np.array([1.0, 0.0, 0.0], np.float32), 1)   # from the empty +x voxels
+    np.testing.assert_array_equal(d[:, 0], 1.0)
+    np.testing.assert_array_equal(p[:, 0], pts)
+
+
+def test_vector_pool_layout_gives_identical_results(ti_cpu):
+    """The kernels take the point pool as (C * N,) f32 3-vectors (the map's layout: faster kNN loop)
+    or as (C * N, 3) f32: insert, points, kNN and the fused pass agree bit for bit between them."""
+    import taichi as ti
+
+    from r2live_ti.geometry import exp_so3
+    cfg = make_cfg(capacity_voxels=20_000)
+    maps = [VoxelMap(cfg.map, cfg.lidar, backend="taichi") for _ in range(2)]
+    impl = maps[1]._impl
+    assert len(impl._ppts.shape) == 1                    # the map's own layout: 3-vectors
+    impl._ppts = ti.ndarray(ti.f32, (impl._ppts.shape[0], 3))
+    rng = np.random.default_rng(9)
+    for step in range(2):
+        cloud = clustered_cloud(rng, 8000, centre=(step * 1.0, 0.0, 0.0))
+        assert maps[0].insert(cloud, np.zeros(3)) == maps[1].insert(cloud, np.zeros(3))
+    np.testing.assert_array_equal(maps[0].points(), maps[1].points())
+    q = clustered_cloud(rng, 3000)
+    for a, b in zip(maps[0].knn(q, 5), maps[1].knn(q, 5)):
+        np.testing.assert_array_equal(a, b)
+    R, t = exp_so3(np.array([0.01, -0.02, 0.03])), np.array([0.05, 0.0, -0.02])
+    a, b = (m.lidar_normal_equations(q, R, t, debug=True) for m in maps)
+    assert a.n_inliers == b.n_inliers > 1000 and a.rejected == b.rejected
+    np.testing.assert_array_equal(a.A, b.A)
+    np.testing.assert_array_equal(a.b, b.b)
+    np.testing.assert_array_equal(a.residual_m, b.residual_m)

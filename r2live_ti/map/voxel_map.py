@@ -165,7 +165,8 @@ class TaichiVoxelMap:
         self._gpu = runtime.current_arch() != "cpu"
         i32, f32, f64 = ti.i32, ti.f32, ti.f64
         self._tab = ti.ndarray(i32, (T, 4))
-        self._pcount, self._ppts, self._pkey = (ti.ndarray(i32, (C,)), ti.ndarray(f32, (C * N, 3)),
+        # the point pool as (C * N,) 3-vectors: the kNN loop reads two rows per step (kernels/voxel_hash.py)
+        self._pcount, self._ppts, self._pkey = (ti.ndarray(i32, (C,)), ti.Vector.ndarray(3, f32, (C * N,)),
                                                 ti.ndarray(i32, (C, 3)))
         self._palive, self._pmark, self._pfree = (ti.ndarray(i32, (C,)), ti.ndarray(i32, (C,)),
                                                   ti.ndarray(i32, (C,)))
