@@ -226,7 +226,7 @@ def main() -> None:
                 mode = "LIVO" if cam else "LIO"
                 key = f"{name}/s{seed}/{mode}"
                 dump[key] = {k: v for k, v in r.items() if k != "camera_timings"}
-                rows.append([name, seed, f"{c['duration_s']:g}", c["faults"] or "-", mode, _f(r["ate_rmse_m"]),
+                rows.append([name, seed, f"{c['duration_s']:g}", c["faults"] or "-", mode, _f(r["ate_rmse_m"], 4),
                              _f(r["ate_max_m"]), _f(r["rot_rmse_deg"], 2), r["frames"], r["diverged"],
                              f"{r['wall_s']:.0f}"])
                 if cam and r["camera_timings"]:
@@ -234,7 +234,7 @@ def main() -> None:
                     timing_tables.append((f"{name} seed {seed}", stage_rows(r["camera_timings"], args.warmup),
                                           med(r["n_used"]), med(r["n_tracked"])))
                     dump[key]["stages"] = stage_rows(r["camera_timings"], args.warmup)
-                print(f"{name} seed {seed} {mode}: ATE {_f(r['ate_rmse_m'])} m ({r['wall_s']:.0f} s)", file=sys.stderr,
+                print(f"{name} seed {seed} {mode}: ATE {_f(r['ate_rmse_m'], 4)} m ({r['wall_s']:.0f} s)", file=sys.stderr,
                       flush=True)
     print(f"\n## Accuracy (ATE after SE(3) alignment){' with ' + ', '.join(args.overrides) if args.overrides else ''}\n")
     print(table(["case", "seed", "s", "faults", "mode", "ATE rmse m", "ATE max m", "rot rmse deg", "frames",

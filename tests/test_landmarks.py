@@ -414,3 +414,47 @@ def test_euroc_tracks_triangulated_with_ground_truth_poses_reproject_within_1px(
     assert n_lm >= 30 and len(sq) >= 3000
     assert rms <= 1.0
     assert 0.5 < np.median(depths) < 10.0                     # inside the Vicon room
+
+
+def test_depth_edges_are_refused_at_placement_and_triangulated_at_the_same_keyframe():
+    """camera.depth_edge_check_at_placement: the map-based along-ray std comes from the lookup's
+    along_ray_std while the landmarks are placed; above depth_prior_max_std_m (a depth edge) the
+    placement is refused, so the landmark stays pending and is triangulated at the same keyframe once
+    it has parallax; below, its along-ray variance is that std squared. Off: along_ray_std is not
+    asked and the placement has depth_prior_std_m (the front end revises it afterwards)."""
+    rng = np.random.default_rng(12)
+    P = np.column_stack([np.full(80, 8.0), rng.uniform(-3, 3, 80), rng.uniform(-2, 2, 80)])
+    poses = _poses(7, step_m=0.15, yaw_step=0.0)                 # sideways: ~3 deg between keyframes
+
+    class Edgy:                                                 # the plane x_G = 8 m; "edges" at y_G < 0
+        asked = 0
+
+        def lookup_rays(self, o, U):
+            return (8.0 - o[0]) / U[:, 0]
+
+        def along_ray_std(self, R_GC, p_GC, P_G, floor_m, fallback_m):
+            Edgy.asked += 1
+            return np.where(P_G[:, 1] < 0.0, 0.5, 0.03)
+
+    for on in (True, False):
+        Edgy.asked = 0
+        cfg = CameraConfig(depth_edge_check_at_placement=on, depth_prior_std_m=0.1)
+        mgr, out = _run_manager(rng, P, poses[:1], cfg=cfg, depth_lookup=Edgy())
+        lms = mgr.landmarks
+        edge = [i for i in lms if P[i, 1] < 0.0]
+        flat = [i for i in lms if P[i, 1] >= 0.0]
+        assert len(edge) >= 20 and len(flat) >= 20 and (Edgy.asked == 1) == on
+        assert all(lms[i].status == "depth_prior" for i in flat)
+        o = poses[0][1]
+        u = (P[flat] - o) / np.linalg.norm(P[flat] - o, axis=1, keepdims=True)
+        along = np.einsum("li,lij,lj->l", u, np.array([lms[i].cov_G for i in flat]), u)
+        np.testing.assert_allclose(along, (0.03 if on else 0.1) ** 2, rtol=1e-9)
+        assert all((lms[i].status == "pending" and lms[i].P_G is None) == on for i in edge)
+        mgr, out = _run_manager(rng, P, poses[3:4], cfg=cfg, depth_lookup=Edgy(), mgr=mgr)
+        assert out[0][2].is_keyframe                           # the second keyframe, 0.45 m aside
+        if on:                                                  # refused again there, and triangulated
+            tri = [i for i in edge if lms[i].status == "triangulated"]
+            assert len(tri) >= 0.9 * len(edge) and out[0][2].triangulated == len(tri)
+            np.testing.assert_allclose(np.array([lms[i].P_G for i in tri]), P[tri], atol=1e-6)
+        else:
+            assert all(lms[i].status == "depth_prior" for i in edge)

@@ -342,11 +342,13 @@ def _noisy_boxes_scene(rng, R_GC, p_GC, n=12000):
     return q @ R_GC.T + p_GC
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")
 @pytest.mark.parametrize("lens", ["radtan", "equidistant", "none"])
 def test_lidar_depth_lookup_rays_and_lazy_mode_equal_the_full_z_buffer(lens):
     """lookup_rays equals __call__ ray by ray; the lazy lookup (prepare keeps the pose, a lookup
     computes the cells its rays need) returns the same depths and fills those cells of the z-buffer
-    with the full prepare's values, to the bit."""
+    with the full prepare's values, to the bit (points at and behind the camera plane included,
+    without numerical warnings)."""
     from r2live_ti.estimator import vio
 
     dist = {"radtan": (-0.12, 0.02, 1e-4, -2e-4), "equidistant": (0.01, -0.005, 0.001, 0.0), "none": ()}[lens]
@@ -357,8 +359,10 @@ def test_lidar_depth_lookup_rays_and_lazy_mode_equal_the_full_z_buffer(lens):
     found = 0
     for k in range(3):
         R_GC, p_GC = exp_so3(np.array([0.1 * k, -0.2, 0.3 + 0.1 * k])), np.array([1.0, -2.0 + k, 0.5])
+        z = np.concatenate([rng.uniform(-0.5, 0.2, 200), [0.05, 1e-9, -1e-9, 1e-300, 0.0]])  # at the camera
+        near = np.column_stack([rng.uniform(-1, 1, z.size), rng.uniform(-1, 1, z.size), z]) @ R_GC.T + p_GC
         for look in (eager, lazy):                                     # two scans; the third drops the first
-            look.add_points(_noisy_boxes_scene(np.random.default_rng(k), R_GC, p_GC))
+            look.add_points(np.vstack([_noisy_boxes_scene(np.random.default_rng(k), R_GC, p_GC), near]))
         n_view = eager.prepare(R_GC, p_GC)
         assert n_view > 1500 and lazy.prepare(R_GC, p_GC) == -1
         extra = _noisy_boxes_scene(rng, R_GC, p_GC)[:300] * 0.5 + 0.5 * p_GC   # nearer, after prepare:
@@ -512,3 +516,50 @@ def test_euroc_stereo_klt_matches_satisfy_the_calibrated_epipolar_geometry(euroc
     line = h1 @ E.T
     dist_px = np.abs(np.sum(h0 * line, axis=1)) / np.linalg.norm(line[:, :2], axis=1) * cam0.focal_px
     assert np.median(dist_px) < 0.7
+
+
+def test_half_resolution_detection_keeps_budget_spacing_and_corner_strength():
+    """camera.detect_level 1: Shi-Tomasi on the cv2.pyrDown image, corners mapped back to full
+    resolution. The budget, the spacing, the border and the flat-cell rule hold as at level 0; the
+    corners pass level 0's quality threshold at full resolution (min-eigenvalue at their pixels;
+    median at least half of level 0's corners') and track a sub-pixel translation as exactly."""
+    img = band_limited(5)
+    cfg = CameraConfig(detect_level=1)
+    f0, f1 = FeatureTracker(PINHOLE).track(0.0, img), FeatureTracker(PINHOLE, cfg).track(0.0, img)
+    assert len(f1) == 150 and np.all(f1.px == np.round(f1.px))            # full-resolution pixels
+    d = np.linalg.norm(f1.px[:, None] - f1.px[None], axis=2) + np.eye(len(f1)) * 1e9
+    assert d.min() >= 19.0
+    b = cfg.klt_window_px // 2 + 1
+    assert PINHOLE.in_image(f1.px, b - 1.0).all()
+    eig = cv2.cornerMinEigenVal(img, 3)
+    s0 = eig[f0.px[:, 1].round().astype(int), f0.px[:, 0].round().astype(int)]
+    s1 = eig[f1.px[:, 1].astype(int), f1.px[:, 0].astype(int)]
+    assert np.median(s1) > 0.5 * np.median(s0) and s1.min() >= cfg.gftt_quality * eig.max()   # level 0's threshold
+    tr = FeatureTracker(PINHOLE, cfg)
+    a, moved = tr.track(0.0, band_limited(0)), tr.track(0.05, band_limited(0, 3.3, -2.1))
+    p0, p1 = _flow(a, moved)
+    assert len(p0) >= 140 and np.median(np.linalg.norm(p1 - p0 - [3.3, -2.1], axis=1)) < 0.03
+    half = band_limited(6)
+    half[:, : W // 2] = 100                              # flat left half: its budget goes right
+    f = FeatureTracker(PINHOLE, CameraConfig(detect_level=1, max_features=120, min_feature_dist_px=15.0)).track(0.0, half)
+    assert len(f) == 120 and (f.px[:, 0] > W // 2 - 5).all()
+
+
+def test_full_resolution_refinement_response_equals_opencv_min_eigenvalue():
+    """The Shi-Tomasi response the level-1 corners are refined with (tracker._min_eig) is OpenCV's
+    cornerMinEigenVal (blockSize 3, Sobel 3) up to its normalisation (4 * 3 * 255)^-2, and the
+    refinement moves each corner onto the strongest response within +- 1 px."""
+    from r2live_ti.estimator.vision import tracker as trk
+
+    img = band_limited(9)
+    eig = cv2.cornerMinEigenVal(img, 3, ksize=3).astype(np.float64) * (4 * 3 * 255) ** 2
+    rng = np.random.default_rng(2)
+    u, v = rng.integers(3, W - 3, 400), rng.integers(3, H - 3, 400)
+    r = trk._min_eig(img, u, v, 1)
+    ref = np.stack([eig[v + dv, u + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], axis=1).reshape(-1, 3, 3)
+    np.testing.assert_allclose(r, ref, rtol=0, atol=1e-5 * eig.max())
+    px = np.column_stack([u, v]).astype(np.float64)
+    moved = trk._refine_to_full_resolution(img, px, 1)
+    assert np.abs(moved - px).max() <= 1.0
+    best = ref.reshape(len(u), -1).max(axis=1)
+    np.testing.assert_allclose(eig[moved[:, 1].astype(int), moved[:, 0].astype(int)], best, rtol=1e-6)

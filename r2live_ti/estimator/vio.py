@@ -40,7 +40,7 @@ from .vision.tracker import FeatureTracker, TrackFrame, to_gray
 log = logging.getLogger(__name__)
 
 _CHUNK = 4096          # points per pass of LidarDepthLookup.prepare (arrays of 32-96 kB)
-_LAZY_CHUNK = 16384    # points per pass of the lazy lookup's candidate scan (arrays of 128-384 kB)
+_RASTER_PX = 4         # cell (px) of the lazy lookup's candidate raster
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,7 +212,8 @@ class VisualFrontEnd:
         upd = self.landmarks.add_frame(tf, R_GC, p_GC, self.depth_lookup)
         if upd.is_keyframe:
             self._last_kf_index = upd.frame_index
-        if upd.depth_prior:
+        if upd.depth_prior and not (self.cfg.camera.depth_edge_check_at_placement
+                                    and hasattr(self.depth_lookup, "along_ray_std")):   # else done at placement
             self._depth_prior_cov(tf, R_GC, p_GC)
         self._update_anchors(tf, nav)
         self.timings_ms["landmarks"] = (time.perf_counter() - t0) * 1e3
@@ -402,8 +403,9 @@ class LidarDepthLookup:
         # lazy: prepare() only stores the pose; a lookup computes the cells it needs (_fill_cells).
         # Needs a lens without fold-back (a point outside a cell's footprint never lands in it)
         self.lazy = bool(lazy) and _lens_is_injective(camera)
-        self._lazy_scans: list[tuple[np.ndarray, np.ndarray]] | None = None   # (points, (3, n) float32)
-        self._scans32: list[np.ndarray] = []
+        self._lazy_scans: list[np.ndarray] | None = None   # the scans of the prepared pose
+        self._buf_out = np.empty((0, 1, 3))                # lazy: scratch of _candidate_test
+        self._buf_ok = np.empty((0, 1), np.uint8)
         self.near_band_m, self.near_band_rel = float(near_band_m), float(near_band_rel)
         self.keep_scans = int(keep_scans)
         self.cell_px = int(cell_px)
@@ -429,12 +431,8 @@ class LidarDepthLookup:
         if pts.shape[0]:
             self._scans.append(pts)
             self._cat = None
-            if self.lazy:                                     # (3, N) float32 rows for the lazy scan
-                self._scans32.append(np.ascontiguousarray(pts.T, np.float32))
         while len(self._scans) > self.keep_scans or (len(self._scans) > 1 and len(self) > self.max_points):
             self._scans.pop(0)
-            if self.lazy:
-                self._scans32.pop(0)
 
     def prepare(self, R_GC: np.ndarray, p_GC: np.ndarray) -> int:
         """Build the z-buffer at camera pose (R_GC, p_GC); returns the number of points in view.
@@ -458,7 +456,7 @@ class LidarDepthLookup:
         if self.lazy:                                       # the scans of now (add_points after this
             self._zdepth = np.full(self._zmin.size, np.inf)  # prepare does not change them)
             self._done.fill(False)
-            self._lazy_scans = list(zip(self._scans, self._scans32))
+            self._lazy_scans = list(self._scans)
             return -1
         if self._cat is None or self._cat.shape[0] != len(self):
             self._cat = np.concatenate(self._scans) if len(self._scans) > 1 else self._scans[0]
@@ -543,7 +541,7 @@ class LidarDepthLookup:
         if self._pose is None or not len(D) or np.linalg.norm(np.asarray(ray_origin_G) - self._pose[1]) > 1e-6:
             return out
         R_GC = self._pose[0]
-        U = np.array([R_GC.T @ d for d in D])                            # as _ray_in_camera
+        U = D @ R_GC                                                     # R_GC^T d row-wise, as _ray_in_camera
         front = U[:, 2] > 1e-6
         if not front.any():
             return out
@@ -561,56 +559,103 @@ class LidarDepthLookup:
         out[rows[ok]] = z0[ok] / U[ok, 2]
         return out
 
+    def along_ray_std(self, R_GC: np.ndarray, p_GC: np.ndarray, P_G: np.ndarray, floor_m: float,
+                      fallback_m: float) -> np.ndarray:
+        """`lidar_depth_std` of landmarks P_G (N, 3) seen from the prepared pose (R_GC, p_GC): the
+        along-ray std (N,) m of their LiDAR depth (LandmarkManager asks at placement)."""
+        return lidar_depth_std(self, self.camera, R_GC, p_GC, P_G, floor_m, fallback_m)
+
     def _fill_cells(self, cells: np.ndarray) -> None:
         """Lazy mode: the z-buffer cells `cells` for the prepared pose, exactly as the full prepare
         computes them. 1. candidates: points whose undistorted (pinhole) pixel lies in the footprint
-        of a needed cell, i.e. the bounding box of its undistorted outline, widened by 2 px; 2. the
-        full prepare's arithmetic on them (cull, lens, cell); 3. min / max / near-band mean of the
-        needed cells (each cell's points in the same order: the same sums). The 3 x 3 cells around
-        each needed one are filled in the same pass (neighbouring-cell lookups, e.g. lidar_depth_std,
-        then need no second scan of the points)."""
-        nrows = self._zmin.size // self._ncols
-        r, c = np.divmod(np.unique(cells), self._ncols)
-        r = np.clip(r[:, None] + np.array([-1, -1, -1, 0, 0, 0, 1, 1, 1]), 0, nrows - 1)
-        c = np.clip(c[:, None] + np.array([-1, 0, 1, -1, 0, 1, -1, 0, 1]), 0, self._ncols - 1)
-        need = np.unique(r * self._ncols + c)
-        need = need[~self._done[need]]
+        of a needed cell, i.e. the bounding box of its undistorted outline, widened by 2 px (tested on
+        a raster of _RASTER_PX pixels, rounded outwards: a superset); 2. the full prepare's
+        arithmetic on them (cull, lens, cell); 3. min / max / near-band mean of the needed cells
+        (each cell's points in the same order: the same sums). The 3 x 3 cells around each needed
+        one are filled in the same pass (neighbouring-cell lookups, e.g. lidar_depth_std, then need
+        no second scan of the points)."""
+        need = self._needed_cells(cells)
+        if not need.size:
+            return
         self._done[need] = True
         scans, (R, p) = self._lazy_scans, self._pose
         boxes = None if self._boxes is None else self._boxes[need]
         if not scans or boxes is None or not np.isfinite(boxes).all():
             if scans:                                         # cannot bound a footprint: all cells
-                self._fill_all(np.concatenate([P for P, _ in scans]), R, p)
+                self._fill_all(np.concatenate(scans), R, p)
             return
-        u0, v0 = boxes[:, 0].min(), boxes[:, 2].min()
-        nu, nv = int(np.ceil(boxes[:, 1].max() - u0)) + 1, int(np.ceil(boxes[:, 3].max() - v0)) + 1
-        nu, nv = nu + 2, nv + 2                                # 1-px raster over the footprints
-        flat_raster = np.zeros(nv * nu + 1, bool)              # index 0: outside the raster
-        raster = flat_raster[1:].reshape(nv, nu)
-        for a, b, c, d in boxes:
-            raster[int(c - v0):int(np.ceil(d - v0)) + 1, int(a - u0):int(np.ceil(b - u0)) + 1] = True
-        cam, rows = self.camera, []
-        # candidate test in float32 on coordinate rows (errors ~1e-5 px, far inside the 2 px margin)
-        R32, p32 = R.astype(np.float32), p.astype(np.float32)
-        fx, fy, au, av = (np.float32(x) for x in (cam.fx, cam.fy, cam.cx - u0, cam.cy - v0))
-        for P, C32, s in ((P, C32, s) for P, C32 in scans for s in range(0, P.shape[0], _LAZY_CHUNK)):
-            d0, d1, d2 = C32[0, s:s + _LAZY_CHUNK] - p32[0], C32[1, s:s + _LAZY_CHUNK] - p32[1], \
-                C32[2, s:s + _LAZY_CHUNK] - p32[2]
-            Z = d0 * R32[0, 2] + d1 * R32[1, 2] + d2 * R32[2, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                iu = (d0 * R32[0, 0] + d1 * R32[1, 0] + d2 * R32[2, 0]) * fx / Z + au
-                iv = (d0 * R32[0, 1] + d1 * R32[1, 1] + d2 * R32[2, 1]) * fy / Z + av
-                ok = (Z > 0.05) & (iu >= 0.0) & (iu < nu - 1) & (iv >= 0.0) & (iv < nv - 1)
-                flat = np.where(ok, iv.astype(np.int32) * np.int32(nu) + iu.astype(np.int32) + np.int32(1), 0)
-            k = np.flatnonzero(flat_raster[flat])
-            if k.size:
-                rows.append((P[s + k] - p) @ R)                   # exact, as the full prepare's rows
-        if rows:
-            self._cells_from(np.concatenate(rows), need)
+        test = self._candidate_test(R, p, boxes)
+        rows = [(P[k] - p) @ R for P in scans if (k := test(P)).size]   # scan by scan, in order
+        if rows:                                              # exact, as the full prepare's rows
+            self._cells_from(np.concatenate(rows) if len(rows) > 1 else rows[0], need)
+
+    def _needed_cells(self, cells: np.ndarray) -> np.ndarray:
+        """The cells not yet computed among `cells` and their 3 x 3 neighbours (ascending)."""
+        nrows = self._zmin.size // self._ncols
+        mark = np.zeros((nrows + 2, self._ncols + 2), bool)   # one cell of padding on every side
+        r, c = np.divmod(np.asarray(cells, np.int64), self._ncols)
+        mark[r + 1, c + 1] = True
+        grown = np.zeros((nrows, self._ncols), bool)
+        for dr in (0, 1, 2):
+            for dc in (0, 1, 2):
+                grown |= mark[dr:dr + nrows, dc:dc + self._ncols]
+        grown = grown.ravel()
+        grown &= ~self._done
+        return np.flatnonzero(grown)
+
+    def _candidate_test(self, R: np.ndarray, p: np.ndarray, boxes: np.ndarray):
+        """test(P) -> indices (ascending) of the points P (n, 3) whose pinhole pixel at the prepared
+        pose lies in one of the footprint boxes (K, 4) (u0, u1, v0, v1) with Z > 0.05 m, or close to
+        them (a superset: boxes rounded outwards to a raster of _RASTER_PX px). One pass of
+        cv2.perspectiveTransform (raster coordinates and 1 / Z), one cv2.inRange, one raster lookup."""
+        import cv2  # noqa: PLC0415
+
+        q, cam = _RASTER_PX, self.camera
+        u0, v0 = np.floor(boxes[:, 0].min()), np.floor(boxes[:, 2].min())
+        c0 = ((boxes[:, 0] - u0) // q).astype(np.int64)
+        c1 = (np.ceil(boxes[:, 1] - u0) // q).astype(np.int64)
+        r0 = ((boxes[:, 2] - v0) // q).astype(np.int64)
+        r1 = (np.ceil(boxes[:, 3] - v0) // q).astype(np.int64)
+        nu, nv = int(c1.max()) + 1, int(r1.max()) + 1
+        pad = np.zeros(nv * nu + 1, bool)                     # index 0: outside the raster
+        dr, dc = np.arange(int((r1 - r0).max()) + 1), np.arange(int((c1 - c0).max()) + 1)
+        rr = r0[:, None, None] + dr[None, :, None] + 0 * dc[None, None, :]
+        cc = c0[:, None, None] + 0 * dr[None, :, None] + dc[None, None, :]
+        inb = (rr <= r1[:, None, None]) & (cc <= c1[:, None, None])
+        pad[rr[inb] * nu + cc[inb] + 1] = True
+        # raster coordinates ((pinhole pixel - (u0, v0)) / q) and 1 / Z: rows K R^T (x - p) / q, w = Z
+        Rt = R.T
+        M = np.zeros((4, 4))
+        M[0, :3] = (cam.fx * Rt[0] + (cam.cx - u0) * Rt[2]) / q
+        M[1, :3] = (cam.fy * Rt[1] + (cam.cy - v0) * Rt[2]) / q
+        M[3, :3] = Rt[2]
+        M[:, 3] = -(M[:, :3] @ p)
+        M[2] = (0.0, 0.0, 0.0, 1.0)
+        lo, hi = (0.0, 0.0, 1e-30), (nu - 1e-4, nv - 1e-4, 20.0)   # in the raster, 0 < 1/Z <= 20
+
+        def test(P: np.ndarray) -> np.ndarray:
+            n = P.shape[0]
+            if self._buf_out.shape[0] < n:                    # scratch, grown geometrically
+                cap = max(n, 2 * self._buf_out.shape[0])
+                self._buf_out, self._buf_ok = np.empty((cap, 1, 3)), np.empty((cap, 1), np.uint8)
+            out3 = cv2.perspectiveTransform(P.reshape(-1, 1, 3), M, self._buf_out[:n])
+            ok = cv2.inRange(out3, lo, hi, self._buf_ok[:n])
+            out = out3.reshape(-1, 3)
+            with np.errstate(invalid="ignore"):               # rows outside (not ok) may not fit int32
+                flat = out[:, 1].astype(np.int32)             # u, v >= 0 where ok: truncation = floor
+                flat *= np.int32(nu)
+                flat += out[:, 0].astype(np.int32)
+            flat += np.int32(1)
+            np.copyto(flat, 0, where=ok.ravel() == 0)
+            return np.flatnonzero(pad[flat])
+        return test
 
     def _cells_from(self, p_C: np.ndarray, need: np.ndarray) -> None:
         """Steps 2-3 of _fill_cells on camera-frame candidate points (n, 3)."""
         X, Y, Z = p_C[:, 0], p_C[:, 1], p_C[:, 2]
+        sel = Z > 0.05                                        # as _zbuffer
+        if not sel.all():
+            X, Y, Z = X[sel], Y[sel], Z[sel]
         keep = self._in_frustum_xyz(X, Y, Z)
         if keep is not None:
             X, Y, Z = X[keep], Y[keep], Z[keep]

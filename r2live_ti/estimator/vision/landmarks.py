@@ -23,7 +23,11 @@ placed at depth `depth` (m along the unit ray) with covariance depth_prior_std_m
 and (depth * sigma_px / f)^2 across it; a later triangulation replaces it unless
 camera.depth_prior_over_triangulation is set (then the landmark is placed once, at the first
 keyframe whose LiDAR depth covers it, and stays there: a fixed anchor in G like the LiDAR map,
-where re-placing it at every keyframe's pose would let the pose drift through it).
+where re-placing it at every keyframe's pose would let the pose drift through it). A lookup with
+`along_ray_std` (LidarDepthLookup) gives, with camera.depth_edge_check_at_placement, the
+along-ray std from the map around each landmark at placement; above depth_prior_max_std_m (a depth
+edge) the placement is refused and the landmark stays pending (triangulated at the same keyframe
+when it has the parallax).
 
 Memory is bounded: the window holds at most `window_keyframes` keyframes, landmarks not observed
 for landmark_max_unseen_frames frames are dropped, and at most max_landmarks are kept.
@@ -397,11 +401,10 @@ class LandmarkManager:
         rows = [k for k, i in enumerate(frame.ids.tolist()) if lms[i].status in movable]
         if not rows:
             return 0
-        # 1. unit rays in G, row by row (the arithmetic of the former per-landmark loop)
-        U = np.empty((len(rows), 3))
-        for j, k in enumerate(rows):
-            ray_C = np.array([frame.xy[k, 0], frame.xy[k, 1], 1.0])
-            U[j] = kf.R_GC @ (ray_C / np.linalg.norm(ray_C))
+        # 1. unit rays in G (batched matmuls: the arithmetic of R_GC @ (r / |r|) row by row)
+        ray_C = np.column_stack([frame.xy[rows], np.ones(len(rows))])
+        norm = np.sqrt(np.matmul(ray_C[:, None, :], ray_C[:, :, None])[:, 0, 0])
+        U = np.matmul(kf.R_GC[None], (ray_C / norm[:, None])[:, :, None])[:, :, 0]
         # 2. depths along them
         batch = getattr(depth_lookup, "lookup_rays", None)
         if batch is not None:
@@ -421,12 +424,30 @@ class LandmarkManager:
         uu = u[:, :, None] * u[:, None, :]
         P = kf.p_GC + d[:, None] * u
         across = np.array([(float(x) * sigma_n) ** 2 for x in d])       # Python float pow, as before
-        C = self.cfg.depth_prior_std_m ** 2 * uu + across[:, None, None] * (np.eye(3) - uu)
-        ids = frame.ids[np.asarray(rows)[sel]].tolist()
-        for j, i in enumerate(ids):
+        ids = frame.ids[np.asarray(rows)[sel]]
+        std = self._placement_std(depth_lookup, kf, P)
+        if std is None:
+            C = self.cfg.depth_prior_std_m ** 2 * uu + across[:, None, None] * (np.eye(3) - uu)
+        else:                                             # the map-based std; depth edges refused
+            cap = float(self.cfg.depth_prior_max_std_m)
+            keep = np.flatnonzero(~(std > cap)) if cap > 0.0 else np.arange(len(std))
+            P, uu, across, ids, std = P[keep], uu[keep], across[keep], ids[keep], std[keep]
+            C = (std ** 2)[:, None, None] * uu + across[:, None, None] * (np.eye(3) - uu)
+        for j, i in enumerate(ids.tolist()):
             lm = lms[i]
             lm.P_G, lm.cov_G, lm.status = P[j].copy(), C[j].copy(), "depth_prior"
-        return int(sel.size)
+        return int(len(ids))
+
+    def _placement_std(self, depth_lookup, kf: _Keyframe, P: np.ndarray) -> np.ndarray | None:
+        """Along-ray std (N,) m of landmarks about to be placed at P (N, 3) from the map around them
+        (`depth_lookup.along_ray_std`, e.g. LidarDepthLookup), when camera.depth_edge_check_at_placement
+        and depth_prior_std_from_map ask for it; None otherwise (the fixed depth_prior_std_m, and
+        the front end may revise it after the keyframe)."""
+        c = self.cfg
+        fn = getattr(depth_lookup, "along_ray_std", None)
+        if fn is None or not getattr(c, "depth_edge_check_at_placement", False) or not c.depth_prior_std_from_map:
+            return None
+        return np.asarray(fn(kf.R_GC, kf.p_GC, P, c.depth_prior_std_min_m, c.depth_prior_std_m), np.float64)
 
     def _prune(self, fi: int) -> int:
         """Drop landmarks unseen for too long, pending ones without window observations, and the

@@ -23,7 +23,9 @@ keyframes of the sliding window feed the camera update and new tracks get triang
    detected away from the existing features and spread over a grid_cols x grid_rows grid: every
    cell is first filled up to its share of the budget, the rest of the budget goes to the
    strongest remaining corners anywhere (so textured cells take over from flat ones). New tracks
-   get the next integer ids (never reused).
+   get the next integer ids (never reused). camera.detect_level 1 runs Shi-Tomasi on the
+   half-resolution image (cv2.pyrDown; the corner response over the whole image is most of the
+   detection time) and moves each corner to the strongest full-resolution response within +- 1 px.
    Why keyframes: only keyframe observations position landmarks (landmarks.py), so a corner
    found on an ordinary frame is of no use before the next keyframe; detecting there instead
    gives the landmarks the same first observation and skips the full-image corner response
@@ -326,9 +328,18 @@ class FeatureTracker:
             resp = np.array([k.response for k in kps])
             order = np.lexsort((pts[:, 0], pts[:, 1], -resp))      # ties broken by position
             return pts[order][: 4 * cap]
+        level = int(getattr(self.cfg, "detect_level", 0))
+        scale, full = 2 ** level, img
+        for _ in range(level):                             # camera.detect_level: a coarser image
+            img = cv2.pyrDown(img)
+        if level:                                          # a pixel is free when its full-res pixel is
+            mask = np.ascontiguousarray(mask[::scale, ::scale][:img.shape[0], :img.shape[1]])
         c = cv2.goodFeaturesToTrack(img, maxCorners=cap, qualityLevel=float(self.cfg.gftt_quality),
-                                    minDistance=float(self.cfg.min_feature_dist_px), mask=mask, blockSize=3)
-        return np.zeros((0, 2)) if c is None else c.reshape(-1, 2).astype(np.float64)
+                                    minDistance=float(self.cfg.min_feature_dist_px) / scale, mask=mask, blockSize=3)
+        if c is None:
+            return np.zeros((0, 2))
+        c = c.reshape(-1, 2).astype(np.float64) * scale
+        return _refine_to_full_resolution(full, c, scale - 1) if level else c
 
     # 4. and bookkeeping --------------------------------------------------------------------
     def _assemble(self, stamp_s, ids, px, xy, vel, length, new_px, counts, is_kf, parallax) -> TrackFrame:
@@ -361,6 +372,40 @@ class FeatureTracker:
         parallax = float(np.mean(np.linalg.norm(xy[shared] - kf, axis=1)) * self.camera.focal_px)
         few = shared.size < self.cfg.keyframe_min_tracked_ratio * self._kf_count
         return bool(parallax >= self.cfg.keyframe_parallax_px or few), parallax
+
+
+def _min_eig(img: np.ndarray, u: np.ndarray, v: np.ndarray, reach: int) -> np.ndarray:
+    """Shi-Tomasi response (the smaller eigenvalue of the 3 x 3 structure tensor of 3 x 3 Sobel
+    gradients, unnormalised) at the pixels (u + du, v + dv), |du|, |dv| <= reach: (K, 2 reach + 1,
+    2 reach + 1). Pixels at least reach + 2 from the border."""
+    n = 2 * reach + 5                                        # patch: 3x3 block x 3x3 Sobel, +- reach
+    o = np.arange(n) - (reach + 2)
+    P = img[(v[:, None] + o)[:, :, None], (u[:, None] + o)[:, None, :]].astype(np.float64)   # (K, n, n)
+    sx = P[:, :, 2:] - P[:, :, :-2]                          # Sobel x: [-1 0 1] then [1 2 1] down the rows
+    sy = P[:, 2:, :] - P[:, :-2, :]
+    gx = sx[:, :-2] + 2.0 * sx[:, 1:-1] + sx[:, 2:]          # (K, n - 2, n - 2)
+    gy = sy[:, :, :-2] + 2.0 * sy[:, :, 1:-1] + sy[:, :, 2:]
+
+    def box(a):                                              # 3 x 3 sums -> (K, n - 4, n - 4)
+        r = a[:, :-2] + a[:, 1:-1] + a[:, 2:]
+        return r[:, :, :-2] + r[:, :, 1:-1] + r[:, :, 2:]
+    a, b, c = box(gx * gx), box(gx * gy), box(gy * gy)
+    return 0.5 * (a + c) - np.sqrt((0.5 * (a - c)) ** 2 + b * b)
+
+
+def _refine_to_full_resolution(img: np.ndarray, px: np.ndarray, reach: int) -> np.ndarray:
+    """Corners found on a coarser pyramid level (full-resolution pixels px (K, 2)) moved to the
+    strongest Shi-Tomasi response within +- reach px at full resolution (ties: the first in row order)."""
+    if not len(px) or reach <= 0:
+        return px
+    h, w = img.shape
+    m = reach + 2
+    u = np.clip(np.round(px[:, 0]).astype(np.int64), m, w - 1 - m)
+    v = np.clip(np.round(px[:, 1]).astype(np.int64), m, h - 1 - m)
+    r = _min_eig(img, u, v, reach).reshape(len(px), -1)
+    k = np.argmax(r, axis=1)
+    side = 2 * reach + 1
+    return np.column_stack([u + k % side - reach, v + k // side - reach]).astype(np.float64)
 
 
 def _select(cand: np.ndarray, cells: np.ndarray, mask: np.ndarray, have: np.ndarray, quota: int,
