@@ -525,7 +525,8 @@ def test_half_resolution_detection_keeps_budget_spacing_and_corner_strength():
     median at least half of level 0's corners') and track a sub-pixel translation as exactly."""
     img = band_limited(5)
     cfg = CameraConfig(detect_level=1)
-    f0, f1 = FeatureTracker(PINHOLE).track(0.0, img), FeatureTracker(PINHOLE, cfg).track(0.0, img)
+    f0 = FeatureTracker(PINHOLE, CameraConfig(detect_level=0)).track(0.0, img)
+    f1 = FeatureTracker(PINHOLE, cfg).track(0.0, img)
     assert len(f1) == 150 and np.all(f1.px == np.round(f1.px))            # full-resolution pixels
     d = np.linalg.norm(f1.px[:, None] - f1.px[None], axis=2) + np.eye(len(f1)) * 1e9
     assert d.min() >= 19.0
@@ -543,6 +544,23 @@ def test_half_resolution_detection_keeps_budget_spacing_and_corner_strength():
     half[:, : W // 2] = 100                              # flat left half: its budget goes right
     f = FeatureTracker(PINHOLE, CameraConfig(detect_level=1, max_features=120, min_feature_dist_px=15.0)).track(0.0, half)
     assert len(f) == 120 and (f.px[:, 0] > W // 2 - 5).all()
+
+
+def test_half_resolution_detection_short_of_the_budget_is_redone_at_full_resolution():
+    """Low texture (a flat image with 40 patches of a 1-px checkerboard, which cv2.pyrDown blurs
+    away: fewer corners than the budget): the half-resolution pass finds fewer corners than full
+    resolution does, so level 1 redoes the detection at level 0 and gets exactly its corners."""
+    img = np.full((H, W), 90, np.uint8)
+    rng = np.random.default_rng(4)
+    checker = np.where((np.arange(8)[:, None] + np.arange(8)[None]) % 2 == 0, 40, 200).astype(np.uint8)
+    for u, v in zip(rng.integers(40, W - 40, 40), rng.integers(40, H - 40, 40)):
+        img[v:v + 8, u:u + 8] = checker
+    f0 = FeatureTracker(PINHOLE, CameraConfig(detect_level=0)).track(0.0, img)
+    tr = FeatureTracker(PINHOLE, CameraConfig(detect_level=1))
+    mask = np.full(img.shape, 255, np.uint8)
+    assert len(tr._candidates(img, mask, 1)) < len(f0) < 150       # the coarse pass falls short
+    f1 = tr.track(0.0, img)
+    np.testing.assert_array_equal(f1.px, f0.px)
 
 
 def test_full_resolution_refinement_response_equals_opencv_min_eigenvalue():

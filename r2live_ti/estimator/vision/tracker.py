@@ -25,7 +25,8 @@ keyframes of the sliding window feed the camera update and new tracks get triang
    strongest remaining corners anywhere (so textured cells take over from flat ones). New tracks
    get the next integer ids (never reused). camera.detect_level 1 runs Shi-Tomasi on the
    half-resolution image (cv2.pyrDown; the corner response over the whole image is most of the
-   detection time) and moves each corner to the strongest full-resolution response within +- 1 px.
+   detection time) and moves each corner to the strongest full-resolution response within +- 1 px;
+   where that falls short of the budget (low texture), the detection is redone at full resolution.
    Why keyframes: only keyframe observations position landmarks (landmarks.py), so a corner
    found on an ordinary frame is of no use before the next keyframe; detecting there instead
    gives the landmarks the same first observation and skips the full-image corner response
@@ -300,15 +301,16 @@ class FeatureTracker:
             cv2.circle(mask, (int(u), int(v)), r, 0, -1)
         b = int(self.cfg.klt_window_px) // 2 + 1               # KLT window inside the image
         mask[:b], mask[-b:], mask[:, :b], mask[:, -b:] = 0, 0, 0, 0
-        cand = self._candidates(img, mask)                   # strongest first
-        if not len(cand):
-            return np.zeros((0, 2))
         cols, rows = int(self.cfg.grid_cols), int(self.cfg.grid_rows)
         quota = math.ceil(self.cfg.max_features / (cols * rows))
         have = np.bincount(self._cell(px), minlength=cols * rows) if len(px) else np.zeros(cols * rows, int)
-        cells = self._cell(cand)
-        chosen = _select(cand, cells, mask, have, quota, budget, r)
-        return cand[chosen]
+        level = int(self.cfg.detect_level) if self.cfg.detector != "fast" else 0
+        while True:
+            cand = self._candidates(img, mask, level)        # strongest first
+            chosen = _select(cand, self._cell(cand), mask, have, quota, budget, r) if len(cand) else []
+            if len(chosen) >= budget or level == 0:
+                return cand[chosen] if len(cand) else np.zeros((0, 2))
+            level = 0      # a coarse level fell short of the budget (low texture): full resolution
 
     def _cell(self, px: np.ndarray) -> np.ndarray:
         cols, rows = int(self.cfg.grid_cols), int(self.cfg.grid_rows)
@@ -316,7 +318,7 @@ class FeatureTracker:
         cy = np.clip((px[:, 1] * rows / self.camera.height).astype(int), 0, rows - 1)
         return cy * cols + cx
 
-    def _candidates(self, img: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    def _candidates(self, img: np.ndarray, mask: np.ndarray, level: int = 0) -> np.ndarray:
         """Corner candidates (K, 2), strongest first: Shi-Tomasi (quality relative to the image's
         strongest corner, min distance applied) or FAST (absolute threshold, non-max suppressed)."""
         cap = 4 * int(self.cfg.max_features)
@@ -328,7 +330,6 @@ class FeatureTracker:
             resp = np.array([k.response for k in kps])
             order = np.lexsort((pts[:, 0], pts[:, 1], -resp))      # ties broken by position
             return pts[order][: 4 * cap]
-        level = int(getattr(self.cfg, "detect_level", 0))
         scale, full = 2 ** level, img
         for _ in range(level):                             # camera.detect_level: a coarser image
             img = cv2.pyrDown(img)
