@@ -402,25 +402,35 @@ def test_registration_height_matches_the_road_geometry(ti_cpu, scans, planes):
     assert diffs.max() < 0.015 and np.median(diffs) < 0.006
 
 
-def test_3d_accuracy_against_the_road_corrected_reference(ti_cpu, scans, planes):
-    """Scan-to-map as above against the reference with road-consistent heights, on the frames reached
-    by clean road fits: within 5 cm and 0.2 deg in 3-D on most frames, heights to ~1 cm."""
+def register_from_perturbed_start(scans, poses, n_frames, with_optimum=True):
+    """Scan i registered to the map of scans 0..i-1 inserted at `poses`, from poses[i] perturbed by
+    0.5 m / 2 deg (seeded) and, with_optimum, from poses[i] itself. Rows: |dp| m, rotation deg and
+    height error m (vs poses[i]), then |dp| m, rotation deg between the two optima (NaN without)."""
     cfg = config()
-    poses, n_ok = road_corrected_poses([read_pose(i) for i in range(N_SCANS)], planes)
-    assert n_ok >= 8
     vmap = VoxelMap(cfg.map, cfg.lidar)
     rng = np.random.default_rng(2024)
     vmap.insert(scans[0] @ poses[0][0].T + poses[0][1], poses[0][1])
     rows = []
-    for i in range(1, n_ok):
+    for i in range(1, n_frames):
         R, p = poses[i]
+        q = voxel_downsample(scans[i], 0.5)
         axis, shift = rng.normal(size=3), rng.normal(size=3)
-        R_reg, p_reg = register(vmap, voxel_downsample(scans[i], 0.5),
-                                R @ exp_so3(axis / np.linalg.norm(axis) * np.deg2rad(2.0)),
+        R_reg, p_reg = register(vmap, q, R @ exp_so3(axis / np.linalg.norm(axis) * np.deg2rad(2.0)),
                                 p + shift / np.linalg.norm(shift) * 0.5)
-        rows.append([np.linalg.norm(p_reg - p), np.rad2deg(np.linalg.norm(log_so3(R.T @ R_reg))), p_reg[2] - p[2]])
+        R_opt, p_opt = register(vmap, q, R, p) if with_optimum else (np.full((3, 3), np.nan), np.full(3, np.nan))
+        rows.append([np.linalg.norm(p_reg - p), np.rad2deg(np.linalg.norm(log_so3(R.T @ R_reg))), p_reg[2] - p[2],
+                     np.linalg.norm(p_reg - p_opt),
+                     np.rad2deg(np.linalg.norm(log_so3(R_opt.T @ R_reg))) if with_optimum else np.nan])
         vmap.insert(scans[i] @ R.T + p, p)
-    e = np.array(rows)
+    return np.array(rows)
+
+
+def test_3d_accuracy_against_the_road_corrected_reference(ti_cpu, scans, planes):
+    """Scan-to-map as above against the reference with road-consistent heights, on the frames reached
+    by clean road fits: within 5 cm and 0.2 deg in 3-D on most frames, heights to ~1 cm."""
+    poses, n_ok = road_corrected_poses([read_pose(i) for i in range(N_SCANS)], planes)
+    assert n_ok >= 8
+    e = register_from_perturbed_start(scans, poses, n_ok, with_optimum=False)
     within = (e[:, 0] < 0.05) & (e[:, 1] < 0.2)
     print(f"\nvs road-corrected reference ({len(e)} frames): 3-D median {np.median(e[:, 0]) * 100:.1f} cm, "
           f"p95 {np.percentile(e[:, 0], 95) * 100:.1f} cm; rot median {np.median(e[:, 1]):.3f} deg; "
@@ -471,28 +481,6 @@ def test_corrected_reference_agrees_with_the_road(planes, variant):
     assert max(abs(p[2] - q[2]) for (_, p), (_, q) in zip(poses[:n_ok], road[:n_ok])) < 0.03
 
 
-def register_from_perturbed_start(scans, poses, n_frames):
-    """Scan i registered to the map of scans 0..i-1 inserted at `poses`, from poses[i] perturbed by
-    0.5 m / 2 deg (seeded) and from poses[i] itself. Rows: |dp| m, rotation deg (vs poses[i]) and
-    |dp| m, rotation deg between the two optima."""
-    cfg = config()
-    vmap = VoxelMap(cfg.map, cfg.lidar)
-    rng = np.random.default_rng(2024)
-    vmap.insert(scans[0] @ poses[0][0].T + poses[0][1], poses[0][1])
-    rows = []
-    for i in range(1, n_frames):
-        R, p = poses[i]
-        q = voxel_downsample(scans[i], 0.5)
-        axis, shift = rng.normal(size=3), rng.normal(size=3)
-        R_reg, p_reg = register(vmap, q, R @ exp_so3(axis / np.linalg.norm(axis) * np.deg2rad(2.0)),
-                                p + shift / np.linalg.norm(shift) * 0.5)
-        R_opt, p_opt = register(vmap, q, R, p)
-        rows.append([np.linalg.norm(p_reg - p), np.rad2deg(np.linalg.norm(log_so3(R.T @ R_reg))),
-                     np.linalg.norm(p_reg - p_opt), np.rad2deg(np.linalg.norm(log_so3(R_opt.T @ R_reg)))])
-        vmap.insert(scans[i] @ R.T + p, p)
-    return np.array(rows)
-
-
 # measured within 5 cm / 0.2 deg in 3-D, of 19 (Dec 2026); the asserts allow two frames less
 MEASURED_WITHIN = {"zrp": 13, "6dof": 19}
 
@@ -510,5 +498,5 @@ def test_3d_accuracy_against_the_corrected_reference(ti_cpu, scans, variant):
           f"p95 {np.percentile(e[:, 0], 95) * 100:.1f} cm; rot median {np.median(e[:, 1]):.3f} deg; "
           f"within 5 cm / 0.2 deg {within.sum()}/{len(e)}")
     assert within.sum() >= MEASURED_WITHIN[variant] - 2
-    assert np.sum((e[:, 2] < 0.01) & (e[:, 3] < 0.05)) >= 0.9 * len(e)
+    assert np.sum((e[:, 3] < 0.01) & (e[:, 4] < 0.05)) >= 0.9 * len(e)
     assert e[:, 0].max() < 0.15 and e[:, 1].max() < 0.5
