@@ -170,7 +170,7 @@ class CameraConfig:
     gftt_quality: float = param(0.01, "-", "Shi-Tomasi quality level (fraction of the strongest corner response)", min=1e-6, max=1.0)
     fast_threshold: int = param(20, "grey levels", "FAST intensity threshold", min=1, max=255)
     ransac_threshold_px: float = param(1.0, "px", "RANSAC epipolar inlier threshold (converted to the normalised plane with the focal length)", min=0.0)
-    keyframe_parallax_px: float = param(10.0, "px", "a frame becomes a keyframe when the mean parallax to the last keyframe exceeds this", min=0.0)
+    keyframe_parallax_px: float = param(20.0, "px", "a frame becomes a keyframe when the mean parallax to the last keyframe exceeds this. 20 against 10: on the simulated demo the camera moves a median 11 px per frame, so at 10 px 149 of 260 frames were keyframes; bench_livo, 2 threads, quiet: demo per-image 7.7 -> 4.2 ms median (p95 9.9 -> 9.0). LIVO ATE, 1 thread, 20 vs 10: tunnel 20 s seeds 1/2/3 0.0079/0.0158/0.0172 vs 0.0049/0.0188/0.0247 m, demo seeds 3/4/5 0.0066/0.0087/0.0063 vs 0.0061/0.0071/0.0077 m, demo LiDAR blocked 3 s 0.0102/0.0157/0.0072 vs 0.0116/0.0137/0.0101 m (blocked/clean 1.55/1.80/1.14x vs 1.90/1.93/1.31x), building 150 s 0.0317 vs 0.0336 m (15 px on the 9 seed runs: between the two)", min=0.0)
     keyframe_min_tracked_ratio: float = param(0.5, "-", "a frame becomes a keyframe when fewer than this fraction of the last keyframe's tracks survive", min=0.0, max=1.0)
     triangulation_min_parallax_deg: float = param(1.0, "deg", "min angle between the rays of a landmark before it is triangulated", min=0.0)
     triangulation_max_reproj_px: float = param(3.0, "px", "a triangulated landmark is rejected when one of its reprojection errors exceeds this", min=0.0)
