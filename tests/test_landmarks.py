@@ -417,11 +417,11 @@ def test_euroc_tracks_triangulated_with_ground_truth_poses_reproject_within_1px(
 
 
 def test_depth_edges_are_refused_at_placement_and_triangulated_at_the_same_keyframe():
-    """camera.depth_edge_check_at_placement: the map-based along-ray std comes from the lookup's
+    """camera.depth_prior_std_from_map: the map-based along-ray std comes from the lookup's
     along_ray_std while the landmarks are placed; above depth_prior_max_std_m (a depth edge) the
     placement is refused, so the landmark stays pending and is triangulated at the same keyframe once
-    it has parallax; below, its along-ray variance is that std squared. Off: along_ray_std is not
-    asked and the placement has depth_prior_std_m (the front end revises it afterwards)."""
+    it has parallax; below, its along-ray variance is that std squared. Without the map-based std
+    along_ray_std is not asked, every placement is kept with depth_prior_std_m."""
     rng = np.random.default_rng(12)
     P = np.column_stack([np.full(80, 8.0), rng.uniform(-3, 3, 80), rng.uniform(-2, 2, 80)])
     poses = _poses(7, step_m=0.15, yaw_step=0.0)                 # sideways: ~3 deg between keyframes
@@ -438,7 +438,7 @@ def test_depth_edges_are_refused_at_placement_and_triangulated_at_the_same_keyfr
 
     for on in (True, False):
         Edgy.asked = 0
-        cfg = CameraConfig(depth_edge_check_at_placement=on, depth_prior_std_m=0.1)
+        cfg = CameraConfig(depth_prior_std_from_map=on, depth_prior_std_m=0.1)
         mgr, out = _run_manager(rng, P, poses[:1], cfg=cfg, depth_lookup=Edgy())
         lms = mgr.landmarks
         edge = [i for i in lms if P[i, 1] < 0.0]

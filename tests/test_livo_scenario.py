@@ -349,19 +349,17 @@ def test_lidar_depth_std_follows_the_surface_slope_and_edges():
     assert lidar_depth_std(empty, cam, np.eye(3), np.zeros(3), ul * 4.0 / ul[:, 2:3], floor, fallback)[0] == fallback
 
 
-def test_depth_edge_placements_are_undone_and_smooth_ones_kept():
-    """Fast: camera.depth_prior_max_std_m undoes a LiDAR placement whose map-based along-ray std is
-    above it (a feature beside a 2 m depth step goes back to "pending", without a position) and
-    keeps one on a smooth plane (its covariance along the ray becomes the floor); 0 keeps both."""
-    from types import SimpleNamespace
-
+def test_depth_edge_placements_are_refused_and_smooth_ones_kept():
+    """Fast: camera.depth_prior_max_std_m refuses a LiDAR placement whose map-based along-ray std is
+    above it (a feature beside a 2 m depth step stays "pending", without a position) and keeps one
+    on a smooth plane (its covariance along the ray becomes the map-based std); 0 keeps both. Real
+    LidarDepthLookup, real LandmarkManager placement."""
     from r2live_ti.config import Config, replace
-    from r2live_ti.estimator.vio import LidarDepthLookup, VisualFrontEnd, lidar_depth_std
-    from r2live_ti.estimator.vision.landmarks import Landmark
+    from r2live_ti.estimator.vio import LidarDepthLookup, lidar_depth_std
+    from r2live_ti.estimator.vision.landmarks import LandmarkManager
+    from r2live_ti.estimator.vision.tracker import TrackFrame
 
     cam = _camera()
-    cal = {"camera": {"model": "pinhole", "distortion_model": "radtan", "width": 640, "height": 480,
-                      "intrinsics": [400.0, 400.0, 320.0, 240.0], "distortion": [0.0, 0.0, 0.0, 0.0]}}
     rng = np.random.default_rng(11)
     dirs = np.column_stack([rng.uniform(-0.9, 0.9, 300000), rng.uniform(-0.7, 0.7, 300000), np.ones(300000)])
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -377,13 +375,19 @@ def test_depth_edge_placements_are_undone_and_smooth_ones_kept():
     std = lidar_depth_std(look, cam, np.eye(3), np.zeros(3), np.array([P[0], P[1]]), c.depth_prior_std_min_m,
                           c.depth_prior_std_m)
     assert std[0] > 0.2 > std[1]                                                   # the edge above the cap, the plane below
+    np.testing.assert_array_equal(look.along_ray_std(np.eye(3), np.zeros(3), np.array([P[0], P[1]]),
+                                                     c.depth_prior_std_min_m, c.depth_prior_std_m), std)
+    px = cam.project(np.array([P[0], P[1]]) / np.array([P[0][2], P[1][2]])[:, None])
+    ids = np.array([0, 1])
+    frame = TrackFrame(0.0, 0, ids, px, cam.pixel_to_normalized(px), np.zeros((2, 2)), np.ones(2, np.int32),
+                       np.ones(2, bool), True, 0.0)
     for cap, undone in ((0.2, True), (0.0, False)):
-        fe = VisualFrontEnd(replace(Config(), camera={"depth_prior_max_std_m": cap}), cal, depth_lookup=look)
-        for i, p in P.items():
-            fe.landmarks.landmarks[i] = Landmark(i, 0, 0, status="depth_prior", P_G=p.copy(), cov_G=0.01 * np.eye(3))
-        fe._depth_prior_cov(SimpleNamespace(ids=np.array([0, 1])), np.eye(3), np.zeros(3))
-        edge, flat = fe.landmarks.landmarks[0], fe.landmarks.landmarks[1]
+        mgr = LandmarkManager(cam, replace(Config(), camera={"depth_prior_max_std_m": cap}).camera)
+        mgr.visible(frame)
+        assert mgr.add_frame(frame, np.eye(3), np.zeros(3), look).depth_prior == (1 if undone else 2)
+        edge, flat = mgr.landmarks[0], mgr.landmarks[1]
         assert (edge.status == "pending" and edge.P_G is None) == undone
         assert flat.status == "depth_prior" and flat.P_G is not None
+        np.testing.assert_allclose(flat.P_G, P[1], atol=0.02)                    # on the far plane
         ray = u_flat / np.linalg.norm(u_flat)
         assert ray @ flat.cov_G @ ray == pytest.approx(std[1] ** 2, rel=1e-9)   # the map-based std, along the ray

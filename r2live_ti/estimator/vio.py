@@ -212,40 +212,12 @@ class VisualFrontEnd:
         upd = self.landmarks.add_frame(tf, R_GC, p_GC, self.depth_lookup)
         if upd.is_keyframe:
             self._last_kf_index = upd.frame_index
-        if upd.depth_prior and not (self.cfg.camera.depth_edge_check_at_placement
-                                    and hasattr(self.depth_lookup, "along_ray_std")):   # else done at placement
-            self._depth_prior_cov(tf, R_GC, p_GC)
         self._update_anchors(tf, nav)
         self.timings_ms["landmarks"] = (time.perf_counter() - t0) * 1e3
         self.health.update(n_landmarks=int(upd.landmarks), triangulated=int(upd.triangulated),
                            depth_prior=int(upd.depth_prior))
         self.last_landmark_update = upd
         return upd
-
-    def _depth_prior_cov(self, tf: TrackFrame, R_GC: np.ndarray, p_GC: np.ndarray) -> None:
-        """Along-ray std of the landmarks placed on the LiDAR depth at this keyframe (camera pose
-        R_GC, p_GC) from the map around them (camera.depth_prior_std_from_map, `lidar_depth_std`;
-        Sigma_Ps of eq. 20); the across-ray part of their covariance is kept."""
-        look, cc = self.depth_lookup, self.cfg.camera
-        if not cc.depth_prior_std_from_map or not hasattr(look, "lookup_rays"):
-            return
-        lms = self.landmarks.landmarks
-        new = [i for i in tf.ids.tolist() if (lm := lms.get(i)) is not None and lm.status == "depth_prior"
-               and lm.P_G is not None and ((a := self._anchors.get(i)) is None or a[0] is not lm.P_G)]
-        if not new:
-            return
-        P = np.array([lms[i].P_G for i in new])
-        std = lidar_depth_std(look, self.camera, R_GC, p_GC, P, cc.depth_prior_std_min_m, cc.depth_prior_std_m)
-        u = (P - p_GC) / np.linalg.norm(P - p_GC, axis=1, keepdims=True)
-        uu = u[:, :, None] * u[:, None, :]
-        Q = np.eye(3) - uu
-        cap = float(cc.depth_prior_max_std_m)
-        for k, i in enumerate(new):
-            lm = lms[i]
-            if cap > 0.0 and std[k] > cap:                # a depth edge: undo the placement
-                lm.status, lm.P_G, lm.cov_G = "pending", None, None
-                continue
-            lm.cov_G = std[k] ** 2 * uu[k] + Q[k] @ lm.cov_G @ Q[k]
 
     def _update_anchors(self, tf: TrackFrame, nav: NavState) -> None:
         """Anchor the landmarks positioned (or re-positioned) at this image to its camera frame and

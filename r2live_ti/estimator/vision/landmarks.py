@@ -24,10 +24,10 @@ and (depth * sigma_px / f)^2 across it; a later triangulation replaces it unless
 camera.depth_prior_over_triangulation is set (then the landmark is placed once, at the first
 keyframe whose LiDAR depth covers it, and stays there: a fixed anchor in G like the LiDAR map,
 where re-placing it at every keyframe's pose would let the pose drift through it). A lookup with
-`along_ray_std` (LidarDepthLookup) gives, with camera.depth_edge_check_at_placement, the
-along-ray std from the map around each landmark at placement; above depth_prior_max_std_m (a depth
-edge) the placement is refused and the landmark stays pending (triangulated at the same keyframe
-when it has the parallax).
+`along_ray_std` (LidarDepthLookup) gives, with camera.depth_prior_std_from_map, the along-ray std
+from the map around each landmark at placement; above depth_prior_max_std_m (a depth edge) the
+placement is refused and the landmark stays pending (triangulated at the same keyframe when it has
+the parallax).
 
 Memory is bounded: the window holds at most `window_keyframes` keyframes, landmarks not observed
 for landmark_max_unseen_frames frames are dropped, and at most max_landmarks are kept.
@@ -440,12 +440,11 @@ class LandmarkManager:
 
     def _placement_std(self, depth_lookup, kf: _Keyframe, P: np.ndarray) -> np.ndarray | None:
         """Along-ray std (N,) m of landmarks about to be placed at P (N, 3) from the map around them
-        (`depth_lookup.along_ray_std`, e.g. LidarDepthLookup), when camera.depth_edge_check_at_placement
-        and depth_prior_std_from_map ask for it; None otherwise (the fixed depth_prior_std_m, and
-        the front end may revise it after the keyframe)."""
+        (`depth_lookup.along_ray_std`, e.g. LidarDepthLookup) with camera.depth_prior_std_from_map;
+        None otherwise (the fixed depth_prior_std_m)."""
         c = self.cfg
         fn = getattr(depth_lookup, "along_ray_std", None)
-        if fn is None or not getattr(c, "depth_edge_check_at_placement", False) or not c.depth_prior_std_from_map:
+        if fn is None or not c.depth_prior_std_from_map:
             return None
         return np.asarray(fn(kf.R_GC, kf.p_GC, P, c.depth_prior_std_min_m, c.depth_prior_std_m), np.float64)
 
