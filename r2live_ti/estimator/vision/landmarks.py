@@ -394,7 +394,7 @@ class LandmarkManager:
 
         All rays of the keyframe go to the lookup at once when it has `lookup_rays(ray_origin_G,
         ray_dirs_G) -> depths (N,) m, NaN = none` (LidarDepthLookup), else one call per ray; the
-        same numbers either way (the rays are built row by row as before)."""
+        same numbers either way."""
         kf = self.window[-1]
         movable = ("pending",) if getattr(self.cfg, "depth_prior_over_triangulation", False) else ("pending", "depth_prior")
         lms = self.landmarks
