@@ -83,7 +83,7 @@ def lidar_depth_std(lookup, camera: CameraModel, R_GC: np.ndarray, p_GC: np.ndar
     offs = np.array([[step, 0.0], [-step, 0.0], [0.0, step], [0.0, -step]])
     rays_C = camera.unproject((px[None] + offs[:, None]).reshape(-1, 2))
     # 2. their depths (distance along each ray) and the per-cell change, one-sided where a side is missing
-    dn = np.asarray(lookup.lookup_rays(p_GC, rays_C @ R_GC.T), np.float64).reshape(4, -1)
+    dn = np.asarray(lookup.lookup_rays(p_GC, rays_C @ R_GC.T, plane=False), np.float64).reshape(4, -1)
     g_u, g_v = _mean_finite(dn[0] - d0, d0 - dn[1]), _mean_finite(dn[2] - d0, d0 - dn[3])
     var = floor_m ** 2 + (np.nan_to_num(g_u) ** 2 + np.nan_to_num(g_v) ** 2) / 12.0
     return np.where(np.isfinite(g_u) | np.isfinite(g_v), np.sqrt(var), float(fallback_m))
@@ -366,12 +366,21 @@ class LidarDepthLookup:
     (replayed tunnel / demo keyframes: every cell equal). Per keyframe (prepare + the landmarks'
     lookups, process CPU, same process, loaded machine): demo 7.4 -> 5.2 ms, tunnel 11.9 -> 6.6 ms.
     Needs a lens without fold-back (_lens_is_injective), else it stays eager.
+    `plane_fit=True` (camera.depth_plane_fit): the z-buffer also keeps its points, and a ray's depth
+    is where it cuts the plane through the front-surface points of the 2 x 2 cells around its pixel
+    (_plane_depths; the cell mean where no well-spread plane fits). The cell mean's error is the
+    depth change across the cell on a slanted surface: on the simulated building the plane fit
+    brought the LiDAR-placed landmarks' depth error from 2.8 to 0.7 cm median at placement.
     """
 
     def __init__(self, camera: CameraModel, *, keep_scans: int = 10, cell_px: int = 8,
                  max_spread_rel: float = 0.2, max_points: int = 400_000, near_band_m: float = 0.15,
-                 near_band_rel: float = 0.05, lazy: bool = False):
+                 near_band_rel: float = 0.05, lazy: bool = False, plane_fit: bool = False):
         self.camera = camera
+        # plane_fit: depths from a plane through the points of the 2 x 2 cells around the ray (_plane_depths)
+        self.plane_fit = bool(plane_fit)
+        self._pts: list[tuple[np.ndarray, ...]] = []       # plane_fit: (cell, x, y, Z) of the computed cells
+        self._csr: tuple[np.ndarray, ...] | None = None   # the same sorted by cell, with the cell starts
         # lazy: prepare() only stores the pose; a lookup computes the cells it needs (_fill_cells).
         # Needs a lens without fold-back (a point outside a cell's footprint never lands in it)
         self.lazy = bool(lazy) and _lens_is_injective(camera)
@@ -422,6 +431,7 @@ class LidarDepthLookup:
         self._zmax.fill(-np.inf)
         self._zdepth = self._zmin
         self._lazy_scans = None
+        self._pts, self._csr = [], None
         if not self._scans:
             self._done.fill(True)
             return 0
@@ -468,8 +478,12 @@ class LidarDepthLookup:
             ok = (u >= 0.0) & (u <= self.camera.width - 1) & (v >= 0.0) & (v <= self.camera.height - 1)
         if not ok.all():
             u, v, Z = u[ok], v[ok], Z[ok]
+            if self.plane_fit:
+                X, Y = X[ok], Y[ok]
         # 3. z-buffer (u, v >= 0: truncation = floor)
         cell = (v.astype(np.int64) // self.cell_px) * self._ncols + u.astype(np.int64) // self.cell_px
+        if self.plane_fit:
+            self._keep_points(cell, X, Y, Z)
         np.minimum.at(self._zmin, cell, Z)
         np.maximum.at(self._zmax, cell, Z)
         return cell, Z
@@ -488,7 +502,7 @@ class LidarDepthLookup:
         return None if ok.all() else np.flatnonzero(ok)
 
     def __call__(self, ray_origin_G: np.ndarray, ray_dir_G: np.ndarray) -> float | None:
-        if self.lazy:
+        if self.lazy or self.plane_fit:
             d = self.lookup_rays(ray_origin_G, np.asarray(ray_dir_G, np.float64).reshape(1, 3))[0]
             return None if np.isnan(d) else float(d)
         u_C = _ray_in_camera(self._pose, ray_origin_G, ray_dir_G)
@@ -504,10 +518,12 @@ class LidarDepthLookup:
             return None
         return float(z0 / u_C[2])
 
-    def lookup_rays(self, ray_origin_G: np.ndarray, ray_dirs_G: np.ndarray) -> np.ndarray:
+    def lookup_rays(self, ray_origin_G: np.ndarray, ray_dirs_G: np.ndarray, plane: bool | None = None) -> np.ndarray:
         """`__call__` for N unit rays (N, 3) from one origin at once: depths (N,) m, NaN where
         `__call__` returns None (the same numbers: each ray is rotated into C as there, the lens
-        projection and cell lookup work on all rows together)."""
+        projection and cell lookup work on all rows together). With `plane_fit` (or plane=True) a
+        ray whose 2 x 2 cells hold a well-spread local plane gets the depth where it cuts that plane
+        (_plane_depths), the others the cell mean; plane=False: the cell mean only."""
         D = np.asarray(ray_dirs_G, np.float64).reshape(-1, 3)
         out = np.full(len(D), np.nan)
         if self._pose is None or not len(D) or np.linalg.norm(np.asarray(ray_origin_G) - self._pose[1]) > 1e-6:
@@ -529,6 +545,76 @@ class LidarDepthLookup:
         with np.errstate(invalid="ignore"):
             ok = np.isfinite(z0) & ~(z1 - z0 > self.max_spread_rel * z0)
         out[rows[ok]] = z0[ok] / U[ok, 2]
+        if (self.plane_fit if plane is None else plane) and ok.any():
+            Zp = self._plane_depths(px[ok], U[ok])
+            fit = np.isfinite(Zp)
+            out[rows[ok][fit]] = Zp[fit] / U[ok][fit, 2]
+        return out
+
+    def _keep_points(self, cell: np.ndarray, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> None:
+        """plane_fit: remember the (cell, x = X / Z, y = Y / Z, Z) of points entering the z-buffer."""
+        self._pts.append((cell.copy(), X / Z, Y / Z, Z.copy()))
+        self._csr = None
+
+    def _cell_points(self) -> tuple[np.ndarray, ...]:
+        """The kept points sorted by cell: (starts (ncells + 1,), x, y, Z)."""
+        if self._csr is None:
+            cell = np.concatenate([q[0] for q in self._pts]) if self._pts else np.zeros(0, np.int64)
+            order = np.argsort(cell, kind="stable")
+            cols = [np.concatenate([q[j] for q in self._pts])[order] if self._pts else np.zeros(0) for j in (1, 2, 3)]
+            starts = np.searchsorted(cell[order], np.arange(self._zmin.size + 1))
+            self._csr = (starts, *cols)
+        return self._csr
+
+    def _plane_depths(self, px: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Z (N,) m where the camera-frame unit rays U (N, 3) through pixels px (N, 2) cut the local
+        LiDAR plane, NaN where there is none. 1. the points of the 2 x 2 cells nearest each pixel
+        (a 2 cell_px square holding it at least cell_px / 2 from its border); 2. those within the
+        near band (max(near_band_m, near_band_rel Z)) of their nearest point (the front surface);
+        3. least squares of the inverse depth w = 1 / Z = a + b x + c y over them (exact for a
+        plane: n^T X = d gives 1 / Z = n^T (x, y, 1) / d), needing >= 6 points spread >= 1 px in
+        every direction; 4. Z = 1 / w at the ray, kept when it lies within the band of the points'
+        depths (no extrapolation across the patch)."""
+        cs, nc = self.cell_px, self._ncols
+        nr = self._zmin.size // nc
+        starts, xs, ys, zs = self._cell_points()
+        out = np.full(len(px), np.nan)
+        if not zs.size or nc < 2 or nr < 2:
+            return out
+        c0 = np.clip(np.floor(px[:, 0] / cs - 0.5).astype(np.int64), 0, nc - 2)      # 1. 2 x 2 blocks
+        r0 = np.clip(np.floor(px[:, 1] / cs - 0.5).astype(np.int64), 0, nr - 2)
+        block = (r0[:, None] + np.array([0, 0, 1, 1])) * nc + c0[:, None] + np.array([0, 1, 0, 1])
+        lo, cnt = starts[block].ravel(), (starts[block + 1] - starts[block]).ravel()
+        ray = np.repeat(np.repeat(np.arange(len(px)), 4), cnt)
+        first = np.repeat(np.cumsum(cnt) - cnt, cnt)
+        idx = np.repeat(lo, cnt) + np.arange(int(cnt.sum())) - first
+        if not idx.size:
+            return out
+        x, y, z = xs[idx], ys[idx], zs[idx]
+        zmin = np.full(len(px), np.inf)                                                # 2. front surface
+        np.minimum.at(zmin, ray, z)
+        z0 = zmin[ray]
+        near = z <= z0 + np.maximum(self.near_band_m, self.near_band_rel * z0)
+        ray, x, y, z = ray[near], x[near], y[near], z[near]
+        w = 1.0 / z
+        m = [np.bincount(ray, weights=v, minlength=len(px)) for v in
+             (np.ones_like(w), x, y, w, x * x, x * y, y * y, x * w, y * w)]
+        n = m[0]
+        with np.errstate(invalid="ignore", divide="ignore"):                           # 3. the fit, centred
+            mx, my, mw = m[1] / n, m[2] / n, m[3] / n
+            sxx, sxy, syy = m[4] / n - mx * mx, m[5] / n - mx * my, m[6] / n - my * my
+            sxw, syw = m[7] / n - mx * mw, m[8] / n - my * mw
+            det = sxx * syy - sxy * sxy
+            lam_min = 0.5 * (sxx + syy) - np.sqrt(0.25 * (sxx - syy) ** 2 + sxy * sxy)
+            b, c = (syy * sxw - sxy * syw) / det, (sxx * syw - sxy * sxw) / det
+            wr = mw + b * (U[:, 0] / U[:, 2] - mx) + c * (U[:, 1] / U[:, 2] - my)    # 4. at the ray
+            Zr = 1.0 / wr
+        zmax = np.full(len(px), -np.inf)
+        np.maximum.at(zmax, ray, z)
+        band = np.maximum(self.near_band_m, self.near_band_rel * zmin)
+        ok = (n >= 6) & (lam_min * self.camera.focal_px ** 2 >= 1.0) & (wr > 0) \
+            & (Zr >= zmin - band) & (Zr <= zmax + band)
+        out[ok] = Zr[ok]
         return out
 
     def along_ray_std(self, R_GC: np.ndarray, p_GC: np.ndarray, P_G: np.ndarray, floor_m: float,
@@ -639,6 +725,8 @@ class LidarDepthLookup:
         want = np.zeros(self._zmin.size, bool)
         want[need] = True
         sel = want[cell]
+        if self.plane_fit:
+            self._keep_points(cell[sel], X[ok][sel], Y[ok][sel], Z[sel])
         cell, Z = cell[sel], Z[sel]
         np.minimum.at(self._zmin, cell, Z)
         np.maximum.at(self._zmax, cell, Z)
@@ -791,7 +879,8 @@ class CameraUpdateHandler:
         self._last_image: tuple[np.ndarray, str, NavState] | None = None
         # LiDAR depth prior for new landmarks, fed by the map points passed to `colour` (unless the
         # front end was given its own depth lookup)
-        self.depth = LidarDepthLookup(frontend.camera, lazy=True) if frontend.depth_lookup is None else None
+        self.depth = LidarDepthLookup(frontend.camera, lazy=True, plane_fit=config.camera.depth_plane_fit) \
+            if frontend.depth_lookup is None else None
 
     @property
     def max_delay_s(self) -> float:
