@@ -30,10 +30,11 @@ and in the snapshots (last-seen frame), split into LiDAR-placed and triangulated
 discontinuities flagged (true range changes > 10 cm within 1 px) and the LiDAR depth error binned by
 the surface's range slope per pixel; "shadow" compares every window estimate of a landmark with
 the front end's position at the same moment (binned by posterior/prior variance ratio, window
-observations, outlying observations and largest reprojection error). --plane-probe-px R also places
-each new LiDAR landmark on a plane fitted to the LiDAR points within R px of its feature (a
-diagnostic of the z-buffer's cell quantisation). --seeds S.. runs other simulation seeds (simulated
-into --cache once).
+observations, outlying observations and largest reprojection error). --depth-truth places each
+LiDAR landmark at the TRUE range of its feature's surface point (the simulator's world ray cast from
+the true camera pose at the image time along the true ray of the observed pixel; the estimated pose
+and ray are kept): what perfect LiDAR depth would give (diagnostic). --seeds S.. runs other
+simulation seeds (simulated into --cache once).
 
 Options: --set section.key=value overrides any config parameter (repeatable, e.g.
 --set window.lidar_pose_cov_scale=10 --set filter.estimate_extrinsic=false); --threads sets the
@@ -120,8 +121,6 @@ class _Recorder:
         self.anchor: dict[int, tuple] = {}      # landmark id -> (frame placed, triangulated?, P_G then)
         self.shadow: list[tuple] = []           # (landmark id, solve) pairs of every window result
         self.frame_mismatch = 0
-        self.plane_probe_px = 0.0               # > 0: also place new LiDAR landmarks by a local plane fit
-        self.plane: dict[int, np.ndarray] = {}  # landmark id -> that plane-fit placement (G)
 
     def _on_image(self) -> None:
         """Camera pose of this frame; landmarks positioned for the first time (their anchor frame)."""
@@ -136,52 +135,9 @@ class _Recorder:
             return
         lmm = cam.vio.landmarks
         self.frame_mismatch += int(getattr(lmm, "_frame_index", fi) != fi)
-        new_lidar = []
         for i, lm in lmm.landmarks.items():
             if lm.P_G is not None and i not in self.anchor and lm.status in ("triangulated", "depth_prior"):
                 self.anchor[i] = (fi, lm.status == "triangulated", np.array(lm.P_G, np.float64))
-                if lm.status == "depth_prior":
-                    new_lidar.append(i)
-        if self.plane_probe_px > 0 and new_lidar:
-            self._plane_fit(cam, new_lidar)
-
-    def _plane_fit(self, cam, ids: list) -> None:
-        """Diagnostic alternative to the z-buffer depth (8 px cells, near-band mean): the LiDAR points
-        (the lookup's last scans) projecting within plane_probe_px of the feature and within the near
-        band of the nearest of them, a least-squares plane through them, the ray cut with it."""
-        dl = getattr(cam, "depth", None)
-        pose = getattr(dl, "_pose", None)
-        if dl is None or pose is None or not dl._scans:
-            return
-        R, p = pose
-        pts = np.concatenate(dl._scans)
-        pc = (pts - p) @ R
-        pc = pc[pc[:, 2] > 0.05]
-        px = cam.vio.camera.project(pc)
-        ok = np.isfinite(px).all(axis=1)
-        pc, px = pc[ok], px[ok]
-        lms = cam.vio.landmarks.landmarks
-        r = self.plane_probe_px
-        for i in ids:
-            P_C = (np.asarray(lms[i].P_G) - p) @ R
-            q = cam.vio.camera.project(P_C[None])[0]
-            m = np.flatnonzero((np.abs(px - q) <= r).all(axis=1))
-            if m.size < 6:
-                continue
-            z = pc[m, 2]
-            z0 = z.min()
-            sel = pc[m[z <= z0 + max(dl.near_band_m, dl.near_band_rel * z0)]]
-            if sel.shape[0] < 6:
-                continue
-            c = sel.mean(axis=0)
-            _, sv, Vt = np.linalg.svd(sel - c, full_matrices=False)
-            n = Vt[2]
-            u = P_C / np.linalg.norm(P_C)
-            if sv[1] < 1e-3 * max(sv[0], 1e-12) or abs(n @ u) < 0.1:
-                continue
-            t = float(n @ c) / float(n @ u)
-            if 0.1 < t < 200.0:
-                self.plane[i] = R @ (t * u) + p
 
     def on_window(self, res, manager) -> None:
         """Shadow record of a window result (before it is applied): per landmark its window estimate,
@@ -233,70 +189,42 @@ class _Recorder:
                                    np.array([lm.parallax_deg for lm in lms], float)))
 
 
-def plane_depth_patch(radius_px: float):
-    """Diagnostic (--depth-plane-px): a LidarDepthLookup.__call__ that cuts the ray with a plane
-    fitted to the LiDAR points projecting within radius_px of the ray's pixel and within the near
-    band of the nearest of them (>= 6 points, not degenerate), instead of the 8 px cell's mean depth;
-    falls back to the original lookup elsewhere. Returns (install, restore)."""
+def truth_depth_patch(est, path: Path, T_IC: np.ndarray, world):
+    """Diagnostic (--depth-truth): LidarDepthLookup.lookup_rays returns, for every ray it has a
+    LiDAR depth for, the true range of the surface the ray's pixel sees (the world ray cast from the
+    true camera pose at the image's exposure time, interpolated from the recording's ground truth).
+    Returns (install, restore)."""
     from r2live_ti.estimator import vio
+    from r2live_ti.geometry import quat_xyzw_to_rot
+    from r2live_ti.io.sources import open_source
+    from r2live_ti.sim.raycast import RayCaster
+    from r2live_ti.types import PoseStamped
 
-    orig = vio.LidarDepthLookup.__call__
+    with open_source(path) as src:
+        gt = [(r.stamp_ns, np.array(r.p_GI), quat_xyzw_to_rot(r.quat_GI_xyzw)) for r in src if isinstance(r, PoseStamped)]
+    gt_ns, gt_p, gt_R = np.array([g[0] for g in gt], np.int64), np.array([g[1] for g in gt]), np.array([g[2] for g in gt])
+    caster, now = RayCaster(world), {}
+    orig_update, orig_rays = vio.CameraUpdateHandler.update, vio.LidarDepthLookup.lookup_rays
 
-    def projected(self):
-        key = id(self._pose)
-        if getattr(self, "_plane_key", None) != key:
-            R, p = self._pose
-            pts = np.concatenate(self._scans) if self._scans else np.zeros((0, 3))
-            pc = (pts - p) @ R
-            pc = pc[pc[:, 2] > 0.05]
-            px = self.camera.project(pc) if pc.shape[0] else np.zeros((0, 2))
-            ok = np.isfinite(px).all(axis=1)
-            self._plane_key, self._plane_pts = key, (pc[ok], px[ok])
-        return self._plane_pts
+    def update(self, fs, frame, t_s):
+        now["t_ns"] = np.array([est.t0_ns + int(round(t_s * 1e9))])
+        return orig_update(self, fs, frame, t_s)
 
-    def plane(self, ray_origin_G, ray_dir_G):
-        u_C = vio._ray_in_camera(self._pose, ray_origin_G, ray_dir_G)
-        if u_C is not None and self._scans:
-            pc, px = projected(self)
-            q = self.camera.project(u_C[None] / u_C[2])[0]
-            m = np.flatnonzero((np.abs(px - q) <= radius_px).all(axis=1))
-            if m.size >= 6:
-                z = pc[m, 2]
-                z0 = z.min()
-                sel = pc[m[z <= z0 + max(self.near_band_m, self.near_band_rel * z0)]]
-                if sel.shape[0] >= 6:
-                    c = sel.mean(axis=0)
-                    _, sv, Vt = np.linalg.svd(sel - c, full_matrices=False)
-                    n, u = Vt[2], u_C / np.linalg.norm(u_C)
-                    if sv[1] > 1e-3 * max(sv[0], 1e-12) and abs(n @ u) > 0.1:
-                        t = float(n @ c) / float(n @ u)
-                        if 0.05 < t < 200.0:
-                            return t
-        return None
-
-    def call(self, ray_origin_G, ray_dir_G):
-        t = plane(self, ray_origin_G, ray_dir_G)
-        return orig(self, ray_origin_G, ray_dir_G) if t is None else t
-
-    orig_rays = getattr(vio.LidarDepthLookup, "lookup_rays", None)      # the batched lookup, where it exists
-
-    def rays(self, ray_origin_G, ray_dirs_G):
-        d = np.array(orig_rays(self, ray_origin_G, ray_dirs_G), np.float64)
-        for j, u in enumerate(np.asarray(ray_dirs_G, np.float64).reshape(-1, 3)):
-            t = plane(self, ray_origin_G, u)
-            if t is not None:
-                d[j] = t
+    def rays(self, ray_origin_G, ray_dirs_G, plane=None):
+        d = np.array(orig_rays(self, ray_origin_G, ray_dirs_G, plane), np.float64)
+        R_GI, p_GI = _gt_interp(gt_ns, gt_p, gt_R, now["t_ns"])
+        R_true, c_true = R_GI[0] @ T_IC[:3, :3], R_GI[0] @ T_IC[:3, 3] + p_GI[0]
+        D = (np.asarray(ray_dirs_G, np.float64).reshape(-1, 3) @ self._pose[0]) @ R_true.T   # pixel ray, true pose
+        hit = caster.cast(np.repeat(c_true[None], len(D), axis=0), D, 200.0).t_m
+        ok = np.isfinite(d) & np.isfinite(hit)
+        d[ok] = hit[ok]
         return d
 
     def install():
-        vio.LidarDepthLookup.__call__ = call
-        if orig_rays is not None:
-            vio.LidarDepthLookup.lookup_rays = rays
+        vio.CameraUpdateHandler.update, vio.LidarDepthLookup.lookup_rays = update, rays
 
     def restore():
-        vio.LidarDepthLookup.__call__ = orig
-        if orig_rays is not None:
-            vio.LidarDepthLookup.lookup_rays = orig_rays
+        vio.CameraUpdateHandler.update, vio.LidarDepthLookup.lookup_rays = orig_update, orig_rays
     return install, restore
 
 
@@ -395,28 +323,6 @@ def _placement_errors(rec, nimg: int, decomp, split) -> dict:
     return out
 
 
-def _plane_probe_errors(rec, nimg: int, decomp) -> dict:
-    """Section "plane_probe": the plane-fit placement of the same LiDAR landmarks against the
-    z-buffer's (diagnostic, --plane-probe-px)."""
-    out = {}
-    pl = [i for i in rec.plane if i in rec.anchor and rec.anchor[i][0] < nimg]
-    if pl:
-        fi = np.array([rec.anchor[i][0] for i in pl])
-        d_z = decomp(np.array([rec.anchor[i][2] for i in pl]), fi, 1.0)
-        d_p = decomp(np.array([rec.plane[i] for i in pl]), fi, 0.0)
-        cmp = {}
-        for name, m in (("all", np.ones(len(pl), bool)), ("smooth", ~d_z.discontinuity), ("disc", d_z.discontinuity)):
-            m = m & d_z.valid & d_p.valid
-            if m.any():
-                ez, ep = np.abs(d_z.depth_err_m[m]), np.abs(d_p.depth_err_m[m])
-                cmp[name] = {"n": int(m.sum()), "zbuffer_median_m": float(np.median(ez)), "plane_median_m": float(np.median(ep)),
-                             "zbuffer_p90_m": float(np.percentile(ez, 90)), "plane_p90_m": float(np.percentile(ep, 90)),
-                             "zbuffer_mean_m": float(np.mean(d_z.depth_err_m[m])), "plane_mean_m": float(np.mean(d_p.depth_err_m[m]))}
-        cmp["coverage"] = len(pl) / max(1, sum(1 for a in rec.anchor.values() if not a[1]))
-        out["plane_probe"] = cmp
-    return out
-
-
 def _shadow_errors(rec, nimg: int, decomp) -> dict:
     """Section "shadow": every window estimate vs the front end's position at the same moment,
     binned by variance ratio, observations, outlying observations and largest error."""
@@ -508,9 +414,8 @@ def error_decomposition(rec: _Recorder, align: dict, t0_ns: int, gt, T_IC, world
             res[name] = sm
         return res
 
-    # 1. placement (anchor frame); 1b. the plane-fit placement (--plane-probe-px)
+    # 1. placement (anchor frame)
     out.update(_placement_errors(rec, nimg, decomp, split))
-    out.update(_plane_probe_errors(rec, nimg, decomp))
     # 2. current (snapshots, last-seen frame)
     if rec.snaps:
         P = np.concatenate([s[0] for s in rec.snaps])
@@ -582,7 +487,7 @@ def _overrides(cfg, sets: list[str]):
 
 
 def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | None = None,
-             seed: int | None = None, plane_probe_px: float = 0.0, depth_plane_px: float = 0.0) -> dict:
+             seed: int | None = None, depth_truth: bool = False) -> dict:
     from r2live_ti.config import Config
     from r2live_ti.estimator import Estimator
     from r2live_ti.eval import evaluate
@@ -617,7 +522,6 @@ def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | 
         cal["camera_time_offset_s"] = m["td0"]
     est = Estimator(cfg, cal, VoxelMap(cfg.map, cfg.lidar))
     rec = _Recorder(est, snap_s)
-    rec.plane_probe_px = float(plane_probe_px)
     est.subscribe(rec)
     orig_apply = WindowIntegration._apply_landmarks
 
@@ -625,7 +529,7 @@ def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | 
         rec.on_window(res, manager)
         return orig_apply(self_, res, manager)
     WindowIntegration._apply_landmarks = _apply_shadowed
-    patch = plane_depth_patch(depth_plane_px) if depth_plane_px > 0 else None
+    patch = truth_depth_patch(est, path, T_IC, build_world(CASES[name]["scenario"], seed)) if depth_truth else None
     if patch is not None:
         patch[0]()
     gt_ns, gt_p, gt_R = [], [], []
@@ -747,12 +651,8 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[],
                     help="config override section.key=value (YAML value), e.g. window.lidar_pose_cov_scale=10; repeatable")
     ap.add_argument("--threads", type=int, default=1, help="Taichi CPU threads (accuracy does not depend on it)")
-    ap.add_argument("--plane-probe-px", type=float, default=0.0,
-                    help="diagnostic: also place each new LiDAR landmark on a plane fitted to the LiDAR points within "
-                         "this many px of its feature and compare with the z-buffer depth (landmarks.decomposition.plane_probe)")
-    ap.add_argument("--depth-plane-px", type=float, default=0.0,
-                    help="diagnostic: the LiDAR depth of new landmarks from a plane fitted to the points within this many "
-                         "px of the feature (a patched LidarDepthLookup.__call__; 0 = the z-buffer as shipped)")
+    ap.add_argument("--depth-truth", action="store_true",
+                    help="diagnostic: LiDAR landmarks at the true range of their feature's surface point (see above)")
     ap.add_argument("--seeds", type=int, nargs="*", default=None,
                     help="simulation seeds (default: each case's own); others are simulated into --cache once")
     args = ap.parse_args()
@@ -763,8 +663,8 @@ def main() -> None:
     for name, seed in [(n, s) for n in args.cases for s in (args.seeds or [CASES[n]["seed"]])]:
         path = recording(name, args.cache, seed)
         for mode in args.modes:
-            r = run_case(name, mode, path, args.snap_s, args.sets, seed, args.plane_probe_px, args.depth_plane_px)
-            r["depth_plane_px"] = args.depth_plane_px
+            r = run_case(name, mode, path, args.snap_s, args.sets, seed, args.depth_truth)
+            r["depth_truth"] = bool(args.depth_truth)
             results.append(r)
             print(f"{name}/s{seed}/{mode} {' '.join(args.sets)}: ATE {_f(r['ate_rmse_m'])} m, t_d {_f(r['td_final_s'] * 1e3, 2)} ms, "
                   f"lag {r['pose_lag']}, solve {r['solve_ms']}, wall {r['wall_s']:.0f} s", file=sys.stderr)
