@@ -22,6 +22,8 @@ Modes (all LIVO; the estimator driven directly, records in stamp order):
     win_nokfpose as win, but the front end triangulates from the filter's keyframe poses, not the
                 window's (ablation)
     win_nolm    as win, but the window's landmarks are not written back (ablation)
+    win2_td0    window.two_pass from t_d = 0: win_td0 as a first pass, then nowin on its final t_d
+                (the run reported; "pass1" holds the first pass's t_d, ATE and wall time)
 
 Landmark error decomposition (landmarks.decomposition, printed as a second table; see
 error_decomposition): each landmark's error = the filter's pose error at its reference frame + the
@@ -84,6 +86,7 @@ MODES = {
     "win_noext": dict(window=True, threaded=False, td0=None, apply_extrinsic=False),
     "win_nokfpose": dict(window=True, threaded=False, td0=None, kf_poses=False),
     "win_nolm": dict(window=True, threaded=False, td0=None, apply_lm=False),
+    "win2_td0": dict(window=False, threaded=False, td0=None, two_pass=True),
 }
 FAULTS = "time_offset:0.02"
 
@@ -640,6 +643,21 @@ def decomposition_table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def run_mode(name: str, mode: str, path: Path, args, seed: int) -> dict:
+    """run_case, or for a two-pass mode (win2_td0) win_td0 then nowin on its final t_d."""
+    if not MODES[mode].get("two_pass"):
+        return run_case(name, mode, path, args.snap_s, args.sets, seed, args.depth_truth)
+    r1 = run_case(name, "win_td0", path, args.snap_s, args.sets, seed, args.depth_truth)
+    MODES["_pass2"] = dict(window=False, threaded=False, td0=float(r1["td_final_s"]))
+    try:
+        r = run_case(name, "_pass2", path, args.snap_s, args.sets, seed, args.depth_truth)
+    finally:
+        del MODES["_pass2"]
+    r["mode"] = mode
+    r["pass1"] = {"td_final_s": r1["td_final_s"], "ate_rmse_m": r1["ate_rmse_m"], "wall_s": r1["wall_s"]}
+    return r
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/w3cache"))
@@ -663,7 +681,7 @@ def main() -> None:
     for name, seed in [(n, s) for n in args.cases for s in (args.seeds or [CASES[n]["seed"]])]:
         path = recording(name, args.cache, seed)
         for mode in args.modes:
-            r = run_case(name, mode, path, args.snap_s, args.sets, seed, args.depth_truth)
+            r = run_mode(name, mode, path, args, seed)
             r["depth_truth"] = bool(args.depth_truth)
             results.append(r)
             print(f"{name}/s{seed}/{mode} {' '.join(args.sets)}: ATE {_f(r['ate_rmse_m'])} m, t_d {_f(r['td_final_s'] * 1e3, 2)} ms, "

@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 import numpy as np
 import yaml
 
-from .config import Config, load_config, to_dict
+from .config import Config, load_config, replace, to_dict
 from .errors import R2liveError
 from .types import CameraFrame, ImuSample, LidarScan, PoseStamped
 
@@ -207,6 +207,10 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     from .map.downsample import VoxelDownsampler  # noqa: PLC0415
 
     cfg = config if isinstance(config, Config) else load_config(config)
+    if cfg.window.enabled and cfg.window.two_pass and use_camera and cfg.camera.enabled:
+        return _run_two_pass(dataset, out_dir, cfg, use_camera=use_camera, start_s=start_s, end_s=end_s,
+                             on_progress=on_progress, stop=stop, backend=backend, subscribers=subscribers,
+                             calibration_overrides=calibration_overrides)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     # 1. open the recording and resolve the calibration
@@ -237,6 +241,49 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
         src.close()
         result = _write_results(out, state, calib, cfg, dataset, interrupted=stop.is_set())
     return result
+
+
+def calibration_pass(dataset: str | Path, config: Config, *, start_s: float | None = None,
+                     end_s: float | None = None, stop: threading.Event | None = None, backend: str = "taichi",
+                     calibration_overrides: dict | None = None) -> dict:
+    """Run the estimator with the sliding window over the recording (or its start_s..end_s part) and
+    return {"camera_time_offset_s", "R_IC", "p_IC", "wall_s", "images"}: the final calibration
+    (final_calibration; t_d is the window's estimate) without writing anything."""
+    from .estimator import Estimator  # noqa: PLC0415
+    from .io.sources import open_source  # noqa: PLC0415
+    from .map import VoxelMap  # noqa: PLC0415
+    from .map.downsample import VoxelDownsampler  # noqa: PLC0415
+
+    cfg = replace(config, window={"enabled": True, "two_pass": False})
+    src = open_source(dataset, io_config=cfg.io, roles=("imu", "lidar", "camera"))
+    calib = resolve_calibration(src.calibration(), cfg)
+    calib.update(calibration_overrides or {})
+    cfg, _ = resolve_map_config(dataset, cfg, calib)
+    est = Estimator(cfg, calib, VoxelMap(cfg.map, cfg.lidar, backend=backend), camera=True,
+                    downsampler=VoxelDownsampler() if backend == "taichi" else None)
+    state = _RunState(src, est, cfg, use_camera=True)
+    try:
+        state.loop(start_s, end_s, None, stop or threading.Event())
+    finally:
+        src.close()
+    return {**final_calibration(est, calib), "wall_s": state.wall_s, "images": state.counts["camera"]}
+
+
+def _run_two_pass(dataset, out_dir, cfg: Config, *, calibration_overrides, **kw) -> RunResult:
+    """window.two_pass: 1. calibration_pass estimates t_d with the window; 2. the filter runs again
+    with the window off and that t_d (report.json "calibration_pass" holds the first pass)."""
+    stop = kw.get("stop") or threading.Event()
+    first = calibration_pass(dataset, cfg, start_s=kw.get("start_s"), end_s=kw.get("end_s"), stop=stop,
+                             backend=kw.get("backend", "taichi"), calibration_overrides=calibration_overrides)
+    log.info("two-pass run: the window's camera time offset %.2f ms (first pass, %.1f s)",
+             first["camera_time_offset_s"] * 1e3, first["wall_s"])
+    overrides = {**(calibration_overrides or {}), "camera_time_offset_s": first["camera_time_offset_s"]}
+    res = run(dataset, out_dir, replace(cfg, window={"enabled": False}), calibration_overrides=overrides,
+              **{**kw, "stop": stop})
+    res.report["calibration_pass"] = {"camera_time_offset_s": first["camera_time_offset_s"],
+                                      "wall_s": first["wall_s"], "images": first["images"]}
+    _write_text(Path(out_dir) / "report.json", json.dumps(res.report, indent=2, default=_json_default))
+    return res
 
 
 _ROLE_OF = {ImuSample: "imu", LidarScan: "lidar", CameraFrame: "camera"}

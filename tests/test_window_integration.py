@@ -562,6 +562,32 @@ def test_report_carries_the_final_calibration(td_recording, tmp_path):
     assert np.asarray(rep_w["calibration"]["R_IC"]).shape == (3, 3) and res_w.report["calibration"] == rep_w["calibration"]
 
 
+@pytest.mark.slow
+def test_two_pass_run_reruns_the_filter_on_the_first_pass_t_d(td_recording, tmp_path):
+    """window.two_pass: the first pass (calibration_pass, window on) moves t_d from the overridden 0
+    toward the true 30 ms; the results are a window-off run on that t_d, trajectory identical to such
+    a run made directly; report.json records the first pass."""
+    from r2live_ti.eval.trajectory import read_tum
+    from r2live_ti.pipeline import calibration_pass, run
+
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, enabled=True, two_pass=True),
+                              output=dataclasses.replace(cfg.output, write_map=False, report_html=False))
+    start = {"camera_time_offset_s": 0.0}
+    res = run(td_recording, tmp_path / "two", cfg, end_s=5.0, calibration_overrides=start)
+    first = calibration_pass(td_recording, cfg, end_s=5.0, calibration_overrides=start)
+    td = first["camera_time_offset_s"]
+    assert abs(td - TRUE_TD_S) < 0.5 * TRUE_TD_S and first["images"] > 50          # converging from 0
+    assert res.report["calibration_pass"]["camera_time_offset_s"] == td            # deterministic
+    assert res.report["calibration"]["camera_time_offset_s"] == td and "window" not in res.report
+    rep = json.loads((tmp_path / "two" / "report.json").read_text())
+    assert rep["calibration_pass"]["camera_time_offset_s"] == td
+    cfg_off = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, enabled=False))
+    run(td_recording, tmp_path / "one", cfg_off, end_s=5.0, calibration_overrides={"camera_time_offset_s": td})
+    a, b = read_tum(tmp_path / "two" / "trajectory.tum"), read_tum(tmp_path / "one" / "trajectory.tum")
+    assert len(a) > 50 and np.array_equal(a.p, b.p) and np.array_equal(a.stamps_s, b.stamps_s)
+
+
 def test_lidar_pose_cov_scale_inflates_the_pose_prior():
     """window.lidar_pose_cov_scale s multiplies the filter's pose covariance: the prior's square-root
     information is 1/sqrt(s) of the unscaled one, keyframe by keyframe."""
