@@ -74,7 +74,10 @@ def lidar_depth_std(lookup, camera: CameraModel, R_GC: np.ndarray, p_GC: np.ndar
     std^2 = floor_m^2 + (g_u^2 + g_v^2) / 12, with g_u, g_v the depth change (m) per cell in u and
     v from the lookup one cell to either side of the feature's pixel (one-sided where a side has no
     depth; at a depth edge the change, and the std, is large). fallback_m where neither side of
-    either direction has a depth."""
+    either direction has a depth. The neighbours' depths are the cell means even with plane_fit, so
+    the std (and the depth-edge test on it) is the same either way; for a plane-fit depth it is
+    pessimistic on slanted surfaces (a std from the fit itself measured no better: tunnel 20 s
+    seeds 1-6 LIVO ATE 0.0067-0.0070 vs 0.0066 m)."""
     P = np.asarray(P_G, np.float64).reshape(-1, 3)
     d0 = np.linalg.norm(P - p_GC, axis=1)
     # 1. the landmarks' pixels, and the rays one cell to either side in u and v
