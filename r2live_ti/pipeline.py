@@ -245,10 +245,14 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
 
 def calibration_pass(dataset: str | Path, config: Config, *, start_s: float | None = None,
                      end_s: float | None = None, stop: threading.Event | None = None, backend: str = "taichi",
-                     calibration_overrides: dict | None = None) -> dict:
+                     calibration_overrides: dict | None = None,
+                     on_progress: Callable[[Progress], None] | None = None) -> dict:
     """Run the estimator with the sliding window over the recording (or its start_s..end_s part) and
     return {"camera_time_offset_s", "R_IC", "p_IC", "wall_s", "images"}: the final calibration
-    (final_calibration; t_d is the window's estimate) without writing anything."""
+    (final_calibration; t_d is the window's estimate). Writes nothing (per-frame rows spool to a
+    temporary folder)."""
+    import tempfile  # noqa: PLC0415
+
     from .estimator import Estimator  # noqa: PLC0415
     from .io.sources import open_source  # noqa: PLC0415
     from .map import VoxelMap  # noqa: PLC0415
@@ -262,10 +266,14 @@ def calibration_pass(dataset: str | Path, config: Config, *, start_s: float | No
     est = Estimator(cfg, calib, VoxelMap(cfg.map, cfg.lidar, backend=backend), camera=True,
                     downsampler=VoxelDownsampler() if backend == "taichi" else None)
     state = _RunState(src, est, cfg, use_camera=True)
-    try:
-        state.loop(start_s, end_s, None, stop or threading.Event())
-    finally:
-        src.close()
+    with tempfile.TemporaryDirectory(prefix="r2live_calibration_") as spool:
+        state.spool_dir = Path(spool)
+        try:
+            state.loop(start_s, end_s, on_progress, stop or threading.Event())
+        finally:
+            src.close()
+            if state.collector is not None:
+                state.collector.timings.rows(), state.collector.health.rows()   # close the spool files
     return {**final_calibration(est, calib), "wall_s": state.wall_s, "images": state.counts["camera"]}
 
 
@@ -274,7 +282,8 @@ def _run_two_pass(dataset, out_dir, cfg: Config, *, calibration_overrides, **kw)
     with the window off and that t_d (report.json "calibration_pass" holds the first pass)."""
     stop = kw.get("stop") or threading.Event()
     first = calibration_pass(dataset, cfg, start_s=kw.get("start_s"), end_s=kw.get("end_s"), stop=stop,
-                             backend=kw.get("backend", "taichi"), calibration_overrides=calibration_overrides)
+                             backend=kw.get("backend", "taichi"), calibration_overrides=calibration_overrides,
+                             on_progress=kw.get("on_progress"))
     log.info("two-pass run: the window's camera time offset %.2f ms (first pass, %.1f s)",
              first["camera_time_offset_s"] * 1e3, first["wall_s"])
     overrides = {**(calibration_overrides or {}), "camera_time_offset_s": first["camera_time_offset_s"]}

@@ -524,9 +524,10 @@ class LidarDepthLookup:
     def lookup_rays(self, ray_origin_G: np.ndarray, ray_dirs_G: np.ndarray, plane: bool | None = None) -> np.ndarray:
         """`__call__` for N unit rays (N, 3) from one origin at once: depths (N,) m, NaN where
         `__call__` returns None (the same numbers: each ray is rotated into C as there, the lens
-        projection and cell lookup work on all rows together). With `plane_fit` (or plane=True) a
-        ray whose 2 x 2 cells hold a well-spread local plane gets the depth where it cuts that plane
-        (_plane_depths), the others the cell mean; plane=False: the cell mean only."""
+        projection and cell lookup work on all rows together). With `plane_fit` a ray whose 2 x 2
+        cells hold a well-spread local plane gets the depth where it cuts that plane (_plane_depths),
+        the others the cell mean; plane=False gives the cell mean for every ray (the z-buffer keeps
+        points only with plane_fit, so plane=True alone adds nothing)."""
         D = np.asarray(ray_dirs_G, np.float64).reshape(-1, 3)
         out = np.full(len(D), np.nan)
         if self._pose is None or not len(D) or np.linalg.norm(np.asarray(ray_origin_G) - self._pose[1]) > 1e-6:
