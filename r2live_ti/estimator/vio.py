@@ -595,8 +595,7 @@ class LidarDepthLookup:
         if not idx.size:
             return out
         x, y, z = xs[idx], ys[idx], zs[idx]
-        zmin = np.full(len(px), np.inf)                                                # 2. front surface
-        np.minimum.at(zmin, ray, z)
+        zmin = self._zmin[block].min(axis=1)              # 2. front surface (the cells' nearest points)
         z0 = zmin[ray]
         near = z <= z0 + np.maximum(self.near_band_m, self.near_band_rel * z0)
         ray, x, y, z = ray[near], x[near], y[near], z[near]
