@@ -199,34 +199,46 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
     recording carries the true offset). report.json's "calibration" holds the final camera-IMU
     extrinsic and camera time offset of the estimator; "map_resolution" the odometry-map voxel size,
     neighbour radius and capacity used and why (map.resolution auto measures the recording's first
-    scans, `resolve_map_config`); config.yaml holds the resolved values.
+    scans, `resolve_map_config`); config.yaml holds the resolved values. With window.enabled and
+    window.two_pass (and the camera on), `calibration_pass` first estimates t_d with the window, then
+    the results come from a window-off run on it (report.json "calibration_pass": the first pass).
     """
+    cfg = config if isinstance(config, Config) else load_config(config)
+    kw = dict(use_camera=use_camera, start_s=start_s, end_s=end_s, on_progress=on_progress, stop=stop or threading.Event(),
+              backend=backend, subscribers=subscribers, calibration_overrides=calibration_overrides)
+    if cfg.window.enabled and cfg.window.two_pass and use_camera and cfg.camera.enabled:
+        return _run_two_pass(dataset, out_dir, cfg, **kw)
+    return _run_once(dataset, out_dir, cfg, **kw)
+
+
+def _estimator_for(dataset, cfg: Config, roles: tuple, use_camera: bool, backend: str, calibration_overrides):
+    """(source, calibration, resolved config, map resolution, Estimator) of a run: the recording
+    opened with `roles`, its calibration with the overrides, the map resolution (map.resolution auto:
+    measured on the first scans), the estimator and its map."""
     from .estimator import Estimator  # noqa: PLC0415 - keeps `import r2live_ti.pipeline` light
     from .io.sources import open_source  # noqa: PLC0415
     from .map import VoxelMap  # noqa: PLC0415
     from .map.downsample import VoxelDownsampler  # noqa: PLC0415
 
-    cfg = config if isinstance(config, Config) else load_config(config)
-    if cfg.window.enabled and cfg.window.two_pass and use_camera and cfg.camera.enabled:
-        return _run_two_pass(dataset, out_dir, cfg, use_camera=use_camera, start_s=start_s, end_s=end_s,
-                             on_progress=on_progress, stop=stop, backend=backend, subscribers=subscribers,
-                             calibration_overrides=calibration_overrides)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    # 1. open the recording and resolve the calibration
-    roles = ("imu", "lidar", "camera", "ground_truth") if use_camera and cfg.camera.enabled else ("imu", "lidar", "ground_truth")
     src = open_source(dataset, io_config=cfg.io, roles=roles)
     calib = resolve_calibration(src.calibration(), cfg)
     calib.update(calibration_overrides or {})
-    # 2. map resolution (map.resolution auto: measured on the first scans), the resolved config written
     cfg, map_res = resolve_map_config(dataset, cfg, calib)
+    downsampler = VoxelDownsampler() if backend == "taichi" else None   # same indices as the NumPy path
+    est = Estimator(cfg, calib, VoxelMap(cfg.map, cfg.lidar, backend=backend), camera=use_camera, downsampler=downsampler)
+    return src, calib, cfg, map_res, est
+
+
+def _run_once(dataset, out_dir, cfg: Config, *, use_camera, start_s, end_s, on_progress, stop, backend,
+              subscribers, calibration_overrides, extra_report: dict | None = None) -> RunResult:
+    """`run` without the two-pass dispatch; extra_report entries are added to report.json."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    # 1.-3. the recording, its calibration, the map resolution and the estimator; the resolved config written
+    roles = ("imu", "lidar", "camera", "ground_truth") if use_camera and cfg.camera.enabled else ("imu", "lidar", "ground_truth")
+    src, calib, cfg, map_res, est = _estimator_for(dataset, cfg, roles, use_camera, backend, calibration_overrides)
     _write_text(out / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False)
                 + f"# map.resolution {map_res.mode}: {map_res.choice} ({map_res.reason}); the values above are the resolved ones\n")
-    # 3. estimator and its map, events collected
-    lidar_map = VoxelMap(cfg.map, cfg.lidar, backend=backend)
-    downsampler = VoxelDownsampler() if backend == "taichi" else None   # same indices as the NumPy path
-    est = Estimator(cfg, calib, lidar_map, camera=use_camera, downsampler=downsampler)
-    stop = stop or threading.Event()
     state = _RunState(src, est, cfg, use_camera=use_camera and cfg.camera.enabled)
     state.calib = calib
     state.map_resolution = map_res.as_dict()
@@ -239,7 +251,7 @@ def run(dataset: str | Path, out_dir: str | Path, config: Config | str | Path | 
         state.loop(start_s, end_s, on_progress, stop, subscribers)
     finally:
         src.close()
-        result = _write_results(out, state, calib, cfg, dataset, interrupted=stop.is_set())
+        result = _write_results(out, state, calib, cfg, dataset, interrupted=stop.is_set(), extra=extra_report)
     return result
 
 
@@ -253,18 +265,9 @@ def calibration_pass(dataset: str | Path, config: Config, *, start_s: float | No
     temporary folder)."""
     import tempfile  # noqa: PLC0415
 
-    from .estimator import Estimator  # noqa: PLC0415
-    from .io.sources import open_source  # noqa: PLC0415
-    from .map import VoxelMap  # noqa: PLC0415
-    from .map.downsample import VoxelDownsampler  # noqa: PLC0415
-
     cfg = replace(config, window={"enabled": True, "two_pass": False})
-    src = open_source(dataset, io_config=cfg.io, roles=("imu", "lidar", "camera"))
-    calib = resolve_calibration(src.calibration(), cfg)
-    calib.update(calibration_overrides or {})
-    cfg, _ = resolve_map_config(dataset, cfg, calib)
-    est = Estimator(cfg, calib, VoxelMap(cfg.map, cfg.lidar, backend=backend), camera=True,
-                    downsampler=VoxelDownsampler() if backend == "taichi" else None)
+    src, calib, cfg, _, est = _estimator_for(dataset, cfg, ("imu", "lidar", "camera"), True, backend,
+                                             calibration_overrides)
     state = _RunState(src, est, cfg, use_camera=True)
     with tempfile.TemporaryDirectory(prefix="r2live_calibration_") as spool:
         state.spool_dir = Path(spool)
@@ -277,22 +280,18 @@ def calibration_pass(dataset: str | Path, config: Config, *, start_s: float | No
     return {**final_calibration(est, calib), "wall_s": state.wall_s, "images": state.counts["camera"]}
 
 
-def _run_two_pass(dataset, out_dir, cfg: Config, *, calibration_overrides, **kw) -> RunResult:
+def _run_two_pass(dataset, out_dir, cfg: Config, **kw) -> RunResult:
     """window.two_pass: 1. calibration_pass estimates t_d with the window; 2. the filter runs again
     with the window off and that t_d (report.json "calibration_pass" holds the first pass)."""
-    stop = kw.get("stop") or threading.Event()
-    first = calibration_pass(dataset, cfg, start_s=kw.get("start_s"), end_s=kw.get("end_s"), stop=stop,
-                             backend=kw.get("backend", "taichi"), calibration_overrides=calibration_overrides,
-                             on_progress=kw.get("on_progress"))
+    first = calibration_pass(dataset, cfg, start_s=kw["start_s"], end_s=kw["end_s"], stop=kw["stop"],
+                             backend=kw["backend"], calibration_overrides=kw["calibration_overrides"],
+                             on_progress=kw["on_progress"])
     log.info("two-pass run: the window's camera time offset %.2f ms (first pass, %.1f s)",
              first["camera_time_offset_s"] * 1e3, first["wall_s"])
-    overrides = {**(calibration_overrides or {}), "camera_time_offset_s": first["camera_time_offset_s"]}
-    res = run(dataset, out_dir, replace(cfg, window={"enabled": False}), calibration_overrides=overrides,
-              **{**kw, "stop": stop})
-    res.report["calibration_pass"] = {"camera_time_offset_s": first["camera_time_offset_s"],
-                                      "wall_s": first["wall_s"], "images": first["images"]}
-    _write_text(Path(out_dir) / "report.json", json.dumps(res.report, indent=2, default=_json_default))
-    return res
+    overrides = {**(kw["calibration_overrides"] or {}), "camera_time_offset_s": first["camera_time_offset_s"]}
+    extra = {"calibration_pass": {k: first[k] for k in ("camera_time_offset_s", "wall_s", "images")}}
+    return _run_once(dataset, out_dir, replace(cfg, window={"enabled": False}),
+                     **{**kw, "calibration_overrides": overrides}, extra_report=extra)
 
 
 _ROLE_OF = {ImuSample: "imu", LidarScan: "lidar", CameraFrame: "camera"}
@@ -407,7 +406,8 @@ def _stage_stats(timings: list[dict]) -> dict:
     return stats
 
 
-def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, interrupted: bool) -> RunResult:
+def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, interrupted: bool,
+                   extra: dict | None = None) -> RunResult:
     from .eval.trajectory import Trajectory, write_euroc_csv, write_kitti, write_tum  # noqa: PLC0415
     from .geometry import rot_to_quat_xyzw  # noqa: PLC0415
 
@@ -428,7 +428,7 @@ def _write_results(out: Path, st: _RunState, calib: dict, cfg: Config, dataset, 
     if len(st.gt):
         write_tum(st.gt.trajectory(), out / "gt_trajectory.tum")
         files["ground_truth"] = str(out / "gt_trajectory.tum")
-    report = _report(st, len(col), timings, traj, cfg, dataset, interrupted)
+    report = {**_report(st, len(col), timings, traj, cfg, dataset, interrupted), **(extra or {})}
     if st.dense is not None:
         report["map"] = st.dense.finalize(out / "map.ply")
         files["map"] = str(out / "map.ply")
