@@ -490,7 +490,8 @@ def _overrides(cfg, sets: list[str]):
 
 
 def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | None = None,
-             seed: int | None = None, depth_truth: bool = False) -> dict:
+             seed: int | None = None, depth_truth: bool = False, td0_s: float | None = None) -> dict:
+    """One run of `mode` (MODES); td0_s replaces the mode's starting t_d (the two-pass second run)."""
     from r2live_ti.config import Config
     from r2live_ti.estimator import Estimator
     from r2live_ti.eval import evaluate
@@ -521,8 +522,9 @@ def run_case(name: str, mode: str, path: Path, snap_s: float, sets: list[str] | 
     cal = resolve_calibration(src.calibration(), cfg)
     td_true = float(cal.get("camera_time_offset_s", 0.0))
     T_IC = np.asarray(cal["T_IC"], float)
-    if m["td0"] is not None:
-        cal["camera_time_offset_s"] = m["td0"]
+    td0 = m["td0"] if td0_s is None else td0_s
+    if td0 is not None:
+        cal["camera_time_offset_s"] = td0
     est = Estimator(cfg, cal, VoxelMap(cfg.map, cfg.lidar))
     rec = _Recorder(est, snap_s)
     est.subscribe(rec)
@@ -648,11 +650,7 @@ def run_mode(name: str, mode: str, path: Path, args, seed: int) -> dict:
     if not MODES[mode].get("two_pass"):
         return run_case(name, mode, path, args.snap_s, args.sets, seed, args.depth_truth)
     r1 = run_case(name, "win_td0", path, args.snap_s, args.sets, seed, args.depth_truth)
-    MODES["_pass2"] = dict(window=False, threaded=False, td0=float(r1["td_final_s"]))
-    try:
-        r = run_case(name, "_pass2", path, args.snap_s, args.sets, seed, args.depth_truth)
-    finally:
-        del MODES["_pass2"]
+    r = run_case(name, "nowin", path, args.snap_s, args.sets, seed, args.depth_truth, td0_s=float(r1["td_final_s"]))
     r["mode"] = mode
     r["pass1"] = {"td_final_s": r1["td_final_s"], "ate_rmse_m": r1["ate_rmse_m"], "wall_s": r1["wall_s"]}
     return r
