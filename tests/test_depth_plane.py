@@ -7,14 +7,7 @@ import numpy as np
 import pytest
 
 from r2live_ti.estimator.vio import LidarDepthLookup
-from r2live_ti.estimator.vision.camera_model import CameraModel
-
-
-def _camera() -> CameraModel:
-    return CameraModel.from_calibration({"camera": {"model": "pinhole", "distortion_model": "radtan",
-                                                    "width": 640, "height": 480,
-                                                    "intrinsics": [400.0, 400.0, 320.0, 240.0],
-                                                    "distortion": [0.0, 0.0, 0.0, 0.0]}})
+from test_livo_scenario import _camera           # the 640 x 480 pinhole of the z-buffer tests
 
 
 def _slanted_plane(rng, slant_deg: float, n: int = 60000, noise_m: float = 0.02):
